@@ -35,7 +35,7 @@ class ObstacleClass:
 
 
 CATALOGUE: tuple[ObstacleClass, ...] = (
-    ObstacleClass("cable", (0.30, 0.60), (0.006, 0.012), (0.006, 0.012), 0.6, 1.0),
+    ObstacleClass("cable", (0.30, 0.50), (0.006, 0.012), (0.006, 0.012), 0.6, 1.0),
     ObstacleClass("smartphone", (0.140, 0.165), (0.068, 0.078), (0.007, 0.009), 1.0, 1.0),
     ObstacleClass("power_bank", (0.090, 0.150), (0.060, 0.075), (0.015, 0.028), 0.9, 1.0),
     ObstacleClass("tablet", (0.200, 0.250), (0.140, 0.170), (0.006, 0.008), 1.0, 0.5),
@@ -51,6 +51,13 @@ banks) are what a ToF elevation map loses in its noise."""
 CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in CATALOGUE)
 SEMANTIC_CLASSES: tuple[str, ...] = ("floor",) + CLASS_NAMES
 """Label space of the semantic map: index 0 is bare floor, index k ≥ 1 is ``CATALOGUE[k-1]``."""
+
+
+def max_half_diagonal(names: tuple[str, ...] | None = None) -> float:
+    """Largest footprint half-diagonal over the classes ``names`` (default: all) (m)."""
+    names = CLASS_NAMES if names is None else tuple(names)
+    return max(0.5 * (c.length[1] ** 2 + c.width[1] ** 2) ** 0.5
+               for c in CATALOGUE if c.name in names)
 
 
 def class_index(name: str) -> int:

@@ -1,0 +1,437 @@
+"""``Go2Env``: N Unitree Go2s in MuJoCo as one batched TorchRL environment.
+
+The env writes the raw state (keys in :mod:`semloco.keys`) and leaves observations and rewards to
+transforms: its own ``reward`` is zero. One call to :meth:`step` applies the action as PD
+position targets ``default + 0.25 · a`` (clipped to the joint ranges) and advances every env by
+4 physics steps of 5 ms through MuJoCo's threaded rollout: a 50 Hz policy.
+
+Raw state (``N`` envs, ``K`` obstacle slots; frames of :mod:`semloco.geometry`):
+
+==========================  =================  ==================================================
+key                         shape              meaning
+==========================  =================  ==================================================
+``base_pos``                [N, 3]             world position of the base (m)
+``base_quat``               [N, 4]             world orientation (w, x, y, z)
+``base_pose``               [N, 3]             planar pose (x, y, yaw), world
+``base_lin_vel``            [N, 3]             body-frame linear velocity (m/s)
+``base_ang_vel``            [N, 3]             body-frame angular velocity (rad/s)
+``projected_gravity``       [N, 3]             gravity direction in the body frame
+``joint_pos``/``joint_vel`` [N, 12]            rad, rad/s, order ``robot.JOINT_NAMES``
+``joint_torque``            [N, 12]            applied actuator torque (N·m), last substep
+``joint_target``            [N, 12]            PD target of the applied action (rad)
+``foot_pos``/``foot_vel``   [N, 4, 3]          foot sphere centres, world (m, m/s)
+``foot_contact``            [N, 4] bool        foot on the floor at the end of the step
+``foot_obstacle_contact``   [N, 4] bool        rigid: a MuJoCo contact with an obstacle during the
+                                               step; virtual: the foot sphere overlaps a box
+``body_contact``            [N, 13] bool       trunk, then hip/thigh/calf of each leg touched
+                                               anything during the step (``robot.BODY_CONTACT_PARTS``)
+``obstacle_*``              [N, K(, 4)]        the obstacle list: ``aabb`` world (x_min, y_min,
+                                               x_max, y_max), ``height``, ``cost`` (fragility),
+                                               ``label`` (semantic class), ``valid``
+``obstacle_density``        [N, 1]             density of the env's layout (1/m²)
+``step_count``              [N, 1] long        policy steps since reset
+==========================  =================  ==================================================
+
+Episodes end (``terminated``) on trunk contact, roll or pitch beyond ``max_tilt`` or a base below
+``min_base_height``, and are ``truncated`` after ``episode_length_s``.
+
+Example:
+    >>> from semloco.envs import Go2Env, EnvConfig
+    >>> env = Go2Env(EnvConfig(num_envs=8, obstacle_mode="rigid", density=10.0, seed=0))
+    >>> td = env.reset()
+    >>> td["foot_pos"].shape, td["obstacle_aabb"].shape
+    (torch.Size([8, 4, 3]), torch.Size([8, 58, 4]))
+    >>> td = env.rand_step(td)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from semloco import keys, robot
+from semloco.envs.catalogue import SEMANTIC_CLASSES, class_table
+from semloco.envs.config import DomainRandomization, EnvConfig
+from semloco.envs.layout import (Obstacles, recycle_disk, sample_disk_layout, sample_track_layout,
+                                 stream_slots)
+from semloco.envs.sim import BatchedSim
+from semloco.geometry import projected_gravity, quat_rotate_inverse, quat_to_rpy, yaw_to_quat
+
+__all__ = ["Go2Env", "EnvConfig", "DomainRandomization"]
+
+
+class Go2Env(EnvBase):
+    """Batched Go2 environment; see the module docstring for its keys."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        if not isinstance(config, EnvConfig):
+            raise TypeError(f"config must be an EnvConfig, got {type(config).__name__}")
+        self.config = config
+        n, k = config.num_envs, config.num_obstacles
+        super().__init__(device=config.device, batch_size=torch.Size([n]))
+        self.num_envs, self.num_obstacles = n, k
+        self.sim = BatchedSim(n, k, rigid=config.obstacle_mode == "rigid", nthread=config.nthread,
+                              decimation=robot.DECIMATION)
+        self._gen = torch.Generator()
+        self._gen.manual_seed(config.seed)
+        self._table = class_table(config.obstacle_classes)
+        self._default = robot.default_joint_pos(torch.float64)
+        lo, hi = robot.joint_limits(torch.float64)
+        self._q_lo, self._q_hi = lo.numpy(), hi.numpy()
+        self._home = torch.from_numpy(self.sim.home_state())
+        # Per-env bookkeeping (CPU tensors).
+        self.obstacles = Obstacles.empty(n, k)
+        self.density = torch.full((n,), float(config.density))
+        self.layout_index = torch.arange(n)
+        self._slot_index = torch.full((n, k), -1, dtype=torch.long)
+        self._track: Obstacles | None = None
+        self._track_key: list[tuple[float, int] | None] = [None] * n
+        self.stream_overflow = torch.zeros(n, dtype=torch.long)
+        self._step_count = torch.zeros(n, dtype=torch.long)
+        self._steps_since_refresh = 0
+        self._prev_action = np.zeros((n, robot.NUM_JOINTS))
+        self._joint_target = np.tile(self._default.numpy(), (n, 1))
+        self._latency = torch.zeros(n, dtype=torch.bool)
+        self._last_recycle_xy = torch.zeros(n, 2)
+        self._last_contacts = {
+            keys.FOOT_OBSTACLE_CONTACT: torch.zeros(n, 4, dtype=torch.bool),
+            keys.BODY_CONTACT: torch.zeros(n, len(robot.BODY_CONTACT_PARTS), dtype=torch.bool),
+        }
+        self._make_specs()
+
+    # ------------------------------------------------------------------ public helpers
+    @property
+    def mj_model(self):
+        """The compiled nominal ``mujoco.MjModel`` (before per-env obstacles and randomisation)."""
+        return self.sim.nominal
+
+    @property
+    def models(self):
+        """The N per-env ``MjModel`` copies (obstacles placed, randomised)."""
+        return self.sim.models
+
+    def set_density(self, density: torch.Tensor | float) -> None:
+        """Obstacle density per env (1/m²), applied at each env's next reset."""
+        d = torch.as_tensor(density, dtype=torch.float32).expand(self.num_envs).clone()
+        if not torch.isfinite(d).all() or (d < 0).any():
+            raise ValueError("density: must be finite and >= 0")
+        cap = self.config.pool_density
+        if (d > cap + 1e-6).any():
+            raise ValueError(f"density: {float(d.max())} exceeds the pool's max_density {cap}")
+        self.density = d
+
+    def set_layout_index(self, index: torch.Tensor) -> None:
+        """Track layout per env (``[N]`` long), applied at each env's next reset."""
+        idx = torch.as_tensor(index, dtype=torch.long).expand(self.num_envs).clone()
+        if (idx < 0).any():
+            raise ValueError("layout index: must be >= 0")
+        self.layout_index = idx
+
+    def set_obstacles(self, env_mask: torch.Tensor, obstacles: Obstacles) -> None:
+        """Replace the obstacle slots of envs ``env_mask [N]`` by ``obstacles`` (``[m, K]``) now.
+
+        For hand-built scenes (tests, figures, custom evaluation). In the disk layout such
+        obstacles are recycled like any other once the robot leaves them behind.
+        """
+        env_mask = torch.as_tensor(env_mask, dtype=torch.bool)
+        m = int(env_mask.sum())
+        if obstacles.valid.shape != (m, self.num_obstacles):
+            raise ValueError(f"obstacles: expected leading shape ({m}, {self.num_obstacles}), "
+                             f"got {tuple(obstacles.valid.shape)}")
+        for name, t in (("xy", obstacles.xy), ("half", obstacles.half), ("height", obstacles.height),
+                        ("cost", obstacles.cost)):
+            if not torch.isfinite(t).all():
+                raise ValueError(f"obstacles.{name}: non-finite values")
+        self.obstacles.assign_envs(env_mask, obstacles)
+        self._write_obstacles(env_mask.nonzero().squeeze(1))
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n, k = self.num_envs, self.num_obstacles
+        f = lambda *s: Unbounded(shape=(n, *s), dtype=torch.float32, device=self.device)
+        b = lambda *s: Categorical(2, shape=(n, *s), dtype=torch.bool, device=self.device)
+        self.observation_spec = Composite(
+            {
+                keys.BASE_POS: f(3), keys.BASE_QUAT: f(4), keys.BASE_POSE: f(3),
+                keys.BASE_LIN_VEL: f(3), keys.BASE_ANG_VEL: f(3), keys.PROJECTED_GRAVITY: f(3),
+                keys.JOINT_POS: f(12), keys.JOINT_VEL: f(12), keys.JOINT_TORQUE: f(12),
+                keys.JOINT_TARGET: f(12),
+                keys.FOOT_POS: f(4, 3), keys.FOOT_VEL: f(4, 3), keys.FOOT_CONTACT: b(4),
+                keys.FOOT_OBSTACLE_CONTACT: b(4), keys.BODY_CONTACT: b(len(robot.BODY_CONTACT_PARTS)),
+                keys.OBSTACLE_AABB: f(k, 4), keys.OBSTACLE_HEIGHT: f(k), keys.OBSTACLE_COST: f(k),
+                keys.OBSTACLE_LABEL: Bounded(0, len(SEMANTIC_CLASSES) - 1, shape=(n, k), dtype=torch.long,
+                                             device=self.device),
+                keys.OBSTACLE_VALID: b(k), keys.DENSITY: f(1),
+                keys.STEP_COUNT: Unbounded(shape=(n, 1), dtype=torch.long, device=self.device),
+            },
+            shape=(n,), device=self.device,
+        )
+        self.action_spec = Unbounded(shape=(n, robot.NUM_JOINTS), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {name: b(1) for name in ("done", "terminated", "truncated")}, shape=(n,), device=self.device
+        )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None):
+        seed = 0 if seed is None else int(seed)
+        self._gen.manual_seed(seed)
+        return seed
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDict | None = None, **kwargs) -> TensorDict:
+        n = self.num_envs
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(n).to("cpu", torch.bool)
+        else:
+            mask = torch.ones(n, dtype=torch.bool)
+        ids = mask.nonzero().squeeze(1)
+        if len(ids):
+            self._reset_envs(mask, ids)
+        for v in self._last_contacts.values():
+            v[mask] = False
+        return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool),
+                             include_done=True)
+
+    def _reset_envs(self, mask: torch.Tensor, ids: torch.Tensor) -> None:
+        cfg, g, m = self.config, self._gen, len(ids)
+        dr = cfg.domain_randomization
+        if dr.changes_model:
+            self._randomise_physics(ids.numpy(), dr)
+        self._latency[mask] = torch.rand(m, generator=g) < dr.action_latency_prob
+        # Start pose: the home keyframe at the env's origin, yawed, with joint noise.
+        track = cfg.layout == "track"
+        yaw = torch.zeros(m, dtype=torch.float64) if track else \
+            (2 * torch.rand(m, generator=g, dtype=torch.float64) - 1) * cfg.init_yaw_range
+        state = self._home.expand(m, -1).clone()
+        qs = self.sim.qpos_slice.start
+        state[:, qs + 3: qs + 7] = yaw_to_quat(yaw)
+        qidx = torch.from_numpy(self.sim.qpos_index) + qs
+        noise = (2 * torch.rand(m, robot.NUM_JOINTS, generator=g, dtype=torch.float64) - 1) * cfg.init_joint_noise
+        state[:, qidx] += noise
+        self.sim.state[ids.numpy()] = state.numpy()
+        start_pose = torch.stack([state[:, qs], state[:, qs + 1], yaw], -1).float()
+        # Obstacles.
+        if cfg.obstacle_mode != "none" and self.num_obstacles > 0:
+            if track:
+                self._reset_track(mask, ids, start_pose)
+            else:
+                fresh = sample_disk_layout(start_pose, self.density[mask], self.num_obstacles,
+                                           cfg.layout_radius, self._table, g)
+                self.obstacles.assign_envs(mask, fresh)
+            self._write_obstacles(ids)
+        self._last_recycle_xy[mask] = start_pose[:, :2]
+        self.sim.forward(ids.numpy())
+        self._step_count[mask] = 0
+        self._prev_action[ids.numpy()] = 0.0
+        self._joint_target[ids.numpy()] = self._default.numpy()
+
+    def _reset_track(self, mask: torch.Tensor, ids: torch.Tensor, start_pose: torch.Tensor) -> None:
+        cfg = self.config
+        tc = cfg.track
+        cap = int(round(cfg.pool_density * tc.length * tc.width))
+        if self._track is None:
+            self._track = Obstacles.empty(self.num_envs, cap)
+        for i in ids.tolist():  # one layout per env, drawn from its own seeded generator
+            key = (float(self.density[i]), int(self.layout_index[i]))
+            if self._track_key[i] != key:
+                lay = sample_track_layout(key[0], key[1], length=tc.length, width=tc.width,
+                                          layout_seed=tc.layout_seed, start_clearance=tc.start_clearance,
+                                          table=self._table)
+                one = torch.zeros(self.num_envs, dtype=torch.bool)
+                one[i] = True
+                self._track.assign_envs(one, _pad(lay, cap))
+                self._track_key[i] = key
+        self._slot_index[mask] = -1
+        self._stream(mask, start_pose[:, :2])
+
+    def _stream(self, mask: torch.Tensor, robot_xy: torch.Tensor) -> torch.Tensor:
+        """Refresh the slots of envs ``mask`` from their track layout; returns the changed mask."""
+        tr = self._track
+        new_index, overflow = stream_slots(self._slot_index[mask], tr.xy[mask], tr.valid[mask], robot_xy,
+                                           self.config.layout_radius)
+        changed = (new_index != self._slot_index[mask]).any(dim=1)
+        self._slot_index[mask] = new_index
+        self.stream_overflow[mask] += overflow
+        self.obstacles.assign_envs(mask, tr.index_envs(mask).gather(new_index))
+        full = torch.zeros(self.num_envs, dtype=torch.bool)
+        full[mask.nonzero().squeeze(1)[changed]] = True
+        return full
+
+    def _randomise_physics(self, ids: np.ndarray, dr: DomainRandomization) -> None:
+        g, m = self._gen, len(ids)
+        u = lambda rng, *shape: (rng[0] + (rng[1] - rng[0]) * torch.rand(*shape, generator=g,
+                                                                          dtype=torch.float64)).numpy()
+        self.sim.write_physics(
+            ids, floor_friction=u(dr.floor_friction, m), added_mass=u(dr.added_base_mass, m),
+            com_offset=u(dr.com_offset, m, 3), kp_scale=u(dr.gain_scatter, m, 12),
+            kd_scale=u(dr.gain_scatter, m, 12), strength=u(dr.motor_strength, m, 12),
+        )
+
+    def _write_obstacles(self, ids: torch.Tensor) -> None:
+        if len(ids) == 0:
+            return
+        o = self.obstacles
+        sel = lambda t: t[ids].numpy().astype(np.float64)
+        self.sim.write_obstacles(ids.numpy(), sel(o.xy), sel(o.half), sel(o.height), sel(o.cost),
+                                 o.valid[ids].numpy())
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDict) -> TensorDict:
+        cfg, n = self.config, self.num_envs
+        action = tensordict.get("action")
+        if action.shape != (n, robot.NUM_JOINTS):
+            raise ValueError(f"action: expected shape ({n}, {robot.NUM_JOINTS}), got {tuple(action.shape)}")
+        a = action.detach().to("cpu", torch.float64).numpy()
+        if not np.isfinite(a).all():
+            bad = np.nonzero(~np.isfinite(a).all(axis=1))[0][:8].tolist()
+            raise ValueError(f"action: non-finite values (NaN/inf) in envs {bad}")
+        a = np.clip(a, -cfg.clip_actions, cfg.clip_actions)
+        if self._latency.any():
+            lat = self._latency.numpy()
+            applied = np.where(lat[:, None], self._prev_action, a)
+        else:
+            applied = a
+        self._prev_action = a
+        target = np.clip(self._default.numpy() + robot.ACTION_SCALE * applied, self._q_lo, self._q_hi)
+        self._joint_target = target
+        self._maybe_push()
+        _, sensors = self.sim.step(target)
+        self._step_count += 1
+        contacts = self._contacts(sensors)
+        self._last_contacts = contacts
+        # Obstacles: recycle (disk) or stream (track) every few steps.
+        if cfg.obstacle_mode != "none" and self.num_obstacles > 0:
+            self._steps_since_refresh += 1
+            if self._steps_since_refresh >= cfg.recycle_interval:
+                self._steps_since_refresh = 0
+                self._refresh_obstacles()
+        return self._observe(contacts=contacts, include_done=True)
+
+    def _maybe_push(self) -> None:
+        dr = self.config.domain_randomization
+        if dr.push_interval_s <= 0 or dr.push_velocity <= 0:
+            return
+        every = max(1, int(round(dr.push_interval_s / robot.POLICY_DT)))
+        due = ((self._step_count + 1) % every == 0).nonzero().squeeze(1)
+        if len(due) == 0:
+            return
+        dv = (2 * torch.rand(len(due), 2, generator=self._gen, dtype=torch.float64) - 1) * dr.push_velocity
+        vs = self.sim.qvel_slice.start
+        self.sim.state[due.numpy(), vs:vs + 2] += dv.numpy()
+
+    def _refresh_obstacles(self) -> None:
+        cfg = self.config
+        qpos = self.sim.qpos()
+        xy = torch.from_numpy(qpos[:, 0:2]).float()
+        if cfg.layout == "track":
+            changed = self._stream(torch.ones(self.num_envs, dtype=torch.bool), xy)
+        else:
+            moved = xy - self._last_recycle_xy
+            self.obstacles, recycled = recycle_disk(self.obstacles, xy, moved, cfg.layout_radius,
+                                                    self._table, self._gen)
+            changed = recycled.any(dim=1)
+        self._last_recycle_xy = xy
+        self._write_obstacles(changed.nonzero().squeeze(1))
+
+    def _contacts(self, sensors: np.ndarray) -> dict[str, torch.Tensor]:
+        s = self.sim.sensors
+        if self.config.obstacle_mode == "rigid":
+            # Obstacles and floor are world geoms: contacts with anything but the floor are obstacles.
+            touched = (sensors[:, :, s.foot_any] - sensors[:, :, s.foot_floor]) > 0.5
+            foot_obstacle = torch.from_numpy(touched.any(axis=1))
+        else:
+            foot_obstacle = None  # virtual: geometric overlap, computed in _observe
+        body = torch.from_numpy((sensors[:, :, s.body_any] > 0.5).any(axis=1))
+        return {keys.FOOT_OBSTACLE_CONTACT: foot_obstacle, keys.BODY_CONTACT: body}
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self, contacts: dict, include_done: bool, done: torch.Tensor | None = None) -> TensorDict:
+        cfg, n, sim = self.config, self.num_envs, self.sim
+        qpos = torch.from_numpy(sim.qpos())
+        qvel = torch.from_numpy(sim.qvel())
+        sens = torch.from_numpy(sim._sensor_out[:, -1])
+        quat = qpos[:, 3:7].float()
+        pos = qpos[:, 0:3].float()
+        rpy = quat_to_rpy(quat)
+        lin_world = qvel[:, 0:3].float()
+        foot_pos = sens[:, sim.sensors.foot_pos].float().reshape(n, 4, 3)
+        o = self.obstacles
+        foot_obstacle = contacts[keys.FOOT_OBSTACLE_CONTACT]
+        if foot_obstacle is None:
+            foot_obstacle = _foot_overlaps(foot_pos, o)
+        body_contact = contacts[keys.BODY_CONTACT]
+        out = {
+            keys.BASE_POS: pos,
+            keys.BASE_QUAT: quat,
+            keys.BASE_POSE: torch.stack([pos[:, 0], pos[:, 1], rpy[:, 2]], -1),
+            keys.BASE_LIN_VEL: quat_rotate_inverse(quat, lin_world),
+            keys.BASE_ANG_VEL: qvel[:, 3:6].float(),
+            keys.PROJECTED_GRAVITY: projected_gravity(quat),
+            keys.JOINT_POS: qpos[:, torch.from_numpy(sim.qpos_index)].float(),
+            keys.JOINT_VEL: qvel[:, torch.from_numpy(sim.qvel_index)].float(),
+            keys.JOINT_TORQUE: sens[:, sim.sensors.torque].float(),
+            keys.JOINT_TARGET: torch.from_numpy(self._joint_target).float(),
+            keys.FOOT_POS: foot_pos,
+            keys.FOOT_VEL: sens[:, sim.sensors.foot_vel].float().reshape(n, 4, 3),
+            keys.FOOT_CONTACT: sens[:, sim.sensors.foot_floor] > 0.5,
+            keys.FOOT_OBSTACLE_CONTACT: foot_obstacle,
+            keys.BODY_CONTACT: body_contact,
+            keys.OBSTACLE_AABB: o.aabb,
+            keys.OBSTACLE_HEIGHT: o.height.clone(),
+            keys.OBSTACLE_COST: o.cost.clone(),
+            keys.OBSTACLE_LABEL: o.label.clone(),
+            keys.OBSTACLE_VALID: o.valid.clone(),
+            keys.DENSITY: self.density[:, None].clone(),
+            keys.STEP_COUNT: self._step_count[:, None].clone(),
+        }
+        if include_done:
+            if done is None:
+                terminated = (rpy[:, 0].abs() > cfg.max_tilt) | (rpy[:, 1].abs() > cfg.max_tilt)
+                terminated |= pos[:, 2] < cfg.min_base_height
+                if cfg.terminate_on_trunk_contact:
+                    terminated |= body_contact[:, 0]
+                truncated = (self._step_count >= cfg.episode_steps) & ~terminated
+            else:
+                terminated = truncated = done
+            out["terminated"] = terminated[:, None]
+            out["truncated"] = truncated[:, None]
+            out["done"] = (terminated | truncated)[:, None]
+        if done is None:  # a step, not a reset: the env's own reward is zero (transforms write it)
+            out["reward"] = torch.zeros(n, 1)
+        td = TensorDict(out, batch_size=[n])
+        return td if self.device == torch.device("cpu") else td.to(self.device)
+
+    def close(self, *, raise_if_closed: bool = True):
+        if hasattr(self, "sim"):
+            self.sim.close()
+        try:
+            super().close(raise_if_closed=raise_if_closed)
+        except TypeError:  # older signature
+            super().close()
+
+
+def _foot_overlaps(foot_pos: torch.Tensor, o: Obstacles) -> torch.Tensor:
+    """Foot spheres ``[N, 4, 3]`` overlapping any valid box (``[0, height]`` tall), ``[N, 4]``."""
+    lo = torch.cat([o.xy - o.half, torch.zeros_like(o.height)[..., None]], -1)  # [N, K, 3]
+    hi = torch.cat([o.xy + o.half, o.height[..., None]], -1)
+    p = foot_pos[:, :, None, :]
+    nearest = torch.maximum(torch.minimum(p, hi[:, None]), lo[:, None])
+    inside = ((p - nearest).square().sum(-1) < robot.FOOT_RADIUS**2) & o.valid[:, None, :]
+    return inside.any(dim=-1)
+
+
+def _pad(o: Obstacles, size: int) -> Obstacles:
+    """Pad the slot axis of a ``[1, L]`` layout with empty slots to ``size``."""
+    c = o.valid.shape[1]
+    if c > size:
+        raise ValueError(f"track layout holds {c} obstacles, more than its capacity {size}")
+    out = Obstacles.empty(1, size)
+    for name in ("xy", "half", "height", "label", "cost", "valid"):
+        getattr(out, name)[:, :c] = getattr(o, name)
+    return out
