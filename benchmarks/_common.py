@@ -1,0 +1,56 @@
+"""Helpers shared by the benchmark scripts (timing and a moving open-loop action)."""
+
+from __future__ import annotations
+
+import platform
+import time
+
+import torch
+
+
+def machine() -> str:
+    """A one-line description of the machine the numbers come from."""
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch threads"
+
+
+def stepping_action(step: int, n: int, amplitude: float = 0.6, frequency: float = 2.0) -> torch.Tensor:
+    """An open-loop trot in place: thighs and calves swing in diagonal pairs (``[n, 12]``).
+
+    Moving feet make contacts come and go as they do in training, unlike a robot standing still.
+    """
+    t = step * 0.02
+    phase = torch.tensor([0.0, 0.5, 0.5, 0.0]) * 2 * torch.pi  # FL, FR, RL, RR
+    s = torch.sin(2 * torch.pi * frequency * t + phase)
+    a = torch.zeros(n, 4, 3)
+    a[:, :, 1] = amplitude * s
+    a[:, :, 2] = -amplitude * s.clamp(min=0)
+    return a.reshape(n, 12)
+
+
+def interleaved(fn_a, fn_b, rounds: int, steps: int) -> tuple[float, float]:
+    """Median seconds per call of ``fn_a`` and ``fn_b``, timed in alternating blocks so that a
+    background load hits both alike."""
+    ta, tb = [], []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(steps):
+            fn_a()
+        ta.append((time.perf_counter() - t) / steps)
+        t = time.perf_counter()
+        for _ in range(steps):
+            fn_b()
+        tb.append((time.perf_counter() - t) / steps)
+    ta.sort()
+    tb.sort()
+    return ta[len(ta) // 2], tb[len(tb) // 2]
