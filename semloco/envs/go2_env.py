@@ -150,6 +150,70 @@ class Go2Env(EnvBase):
         self.obstacles.assign_envs(env_mask, obstacles)
         self._write_obstacles(env_mask.nonzero().squeeze(1))
 
+    # ------------------------------------------------------------------ full state (resume)
+    _STATE_TENSORS = ("density", "layout_index", "_slot_index", "stream_overflow", "_step_count",
+                      "_latency", "_last_recycle_xy")
+
+    def state_dict_full(self) -> dict:
+        """Everything that evolves: physics state, obstacles, per-env model edits, counters and the
+        generator, as tensors (loadable with ``torch.load(..., weights_only=True)``)."""
+        sim = self.sim
+        models = sim.models
+        fb, bb, act = sim.floor_geom, sim.base_body, sim.actuator_ids
+        out = {
+            "sim_state": torch.from_numpy(sim.state.copy()),
+            "sensor_last": torch.from_numpy(sim._sensor_out[:, -1].copy()),
+            "prev_action": torch.from_numpy(self._prev_action.copy()),
+            "joint_target": torch.from_numpy(self._joint_target.copy()),
+            "steps_since_refresh": self._steps_since_refresh,
+            "generator": self._gen.get_state(),
+            "obstacles": {f: getattr(self.obstacles, f).clone() for f in _OBSTACLE_FIELDS},
+            "physics": {
+                "floor_friction": torch.tensor([m.geom_friction[fb, 0] for m in models]),
+                "base_mass": torch.tensor([m.body_mass[bb] for m in models]),
+                "base_ipos": torch.tensor(np.stack([m.body_ipos[bb] for m in models])),
+                "gain": torch.tensor(np.stack([m.actuator_gainprm[act, 0] for m in models])),
+                "bias": torch.tensor(np.stack([m.actuator_biasprm[act, :3] for m in models])),
+                "force": torch.tensor(np.stack([m.actuator_forcerange[act] for m in models])),
+            },
+            "contacts": {k: (v.clone() if v is not None else torch.zeros(0)) for k, v in self._last_contacts.items()},
+        }
+        for name in self._STATE_TENSORS:
+            out[name] = getattr(self, name).clone()
+        if self._track is not None:
+            out["track"] = {f: getattr(self._track, f).clone() for f in _OBSTACLE_FIELDS}
+            out["track_key"] = [list(k) if k is not None else [] for k in self._track_key]
+        return out
+
+    def load_state_dict_full(self, state: dict) -> None:
+        """Restore :meth:`state_dict_full` into an env built with the same config."""
+        sim = self.sim
+        sim.state[:] = state["sim_state"].numpy()
+        sim._sensor_out[:, -1] = state["sensor_last"].numpy()
+        self._prev_action = state["prev_action"].numpy().copy()
+        self._joint_target = state["joint_target"].numpy().copy()
+        self._steps_since_refresh = int(state["steps_since_refresh"])
+        self._gen.set_state(state["generator"])
+        for f in _OBSTACLE_FIELDS:
+            setattr(self.obstacles, f, state["obstacles"][f].clone())
+        for name in self._STATE_TENSORS:
+            setattr(self, name, state[name].clone())
+        if "track" in state:
+            self._track = Obstacles(**{f: state["track"][f].clone() for f in _OBSTACLE_FIELDS})
+            self._track_key = [tuple(k) if k else None for k in state["track_key"]]
+        for k, v in state["contacts"].items():
+            self._last_contacts[k] = v.clone() if v.numel() else None
+        phys = state["physics"]
+        fb, bb, act = sim.floor_geom, sim.base_body, sim.actuator_ids
+        for i, m in enumerate(sim.models):
+            m.geom_friction[fb, 0] = float(phys["floor_friction"][i])
+            m.body_mass[bb] = float(phys["base_mass"][i])
+            m.body_ipos[bb] = phys["base_ipos"][i].numpy()
+            m.actuator_gainprm[act, 0] = phys["gain"][i].numpy()
+            m.actuator_biasprm[act, :3] = phys["bias"][i].numpy()
+            m.actuator_forcerange[act] = phys["force"][i].numpy()
+        self._write_obstacles(torch.arange(self.num_envs))
+
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
         n, k = self.num_envs, self.num_obstacles
@@ -193,7 +257,9 @@ class Go2Env(EnvBase):
         ids = mask.nonzero().squeeze(1)
         if len(ids):
             self._reset_envs(mask, ids)
-        for v in self._last_contacts.values():
+        for name, v in self._last_contacts.items():
+            if v is None:  # virtual foot contacts are recomputed from the geometry
+                continue
             v[mask] = False
         return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool),
                              include_done=True)
@@ -414,6 +480,9 @@ class Go2Env(EnvBase):
             super().close(raise_if_closed=raise_if_closed)
         except TypeError:  # older signature
             super().close()
+
+
+_OBSTACLE_FIELDS = ("xy", "half", "height", "label", "cost", "valid")
 
 
 def _foot_overlaps(foot_pos: torch.Tensor, o: Obstacles) -> torch.Tensor:

@@ -1,0 +1,1 @@
+"""Reinforcement learning: observation and reward transforms, networks, two-stage PPO."""

@@ -1,0 +1,379 @@
+"""PPO on the Go2 task with TorchRL: collector, GAE, ClipPPOLoss, KL-adaptive learning rate.
+
+One :class:`PPOTrainer` owns the env, the networks, the optimiser and the collector of a training
+stage and runs :meth:`PPOTrainer.iteration`: collect ``N × T`` steps, compute advantages (GAE,
+bootstrapping from the value of the true next state at a time-out, not at a termination), run
+``epochs × minibatches`` clipped-PPO updates with the velocity estimator's regression loss, adapt
+the learning rate to the measured KL, then update the observation normalisers. Every quantity it
+logs is in the returned metrics (approx-KL, clip fraction, explained variance, steps/s, every
+reward term, episode statistics, curricula).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from semloco import keys
+from semloco.rl import observation as ob
+from semloco.rl.networks import Actor, Critic, NetworkConfig, make_actor, make_critic
+from semloco.rl.task import TaskConfig, make_env
+from semloco.rl.transforms import REWARD_TERMS
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters (legged_gym's defaults unless noted)."""
+
+    steps_per_env: int = 24
+    """T: policy steps per env per iteration."""
+    epochs: int = 5
+    minibatches: int = 4
+    learning_rate: float = 1e-3
+    desired_kl: float = 0.01
+    """Target of the adaptive learning rate (÷1.5 above 2×, ×1.5 below ½×)."""
+    lr_bounds: tuple[float, float] = (1e-5, 1e-2)
+    clip_epsilon: float = 0.2
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    entropy_coeff: float = 0.005
+    critic_coeff: float = 1.0
+    estimator_coeff: float = 1.0
+    """Weight of the velocity estimator's MSE in the total loss."""
+    max_grad_norm: float = 1.0
+    clip_value: float | None = 0.2
+    """Clip of the value update (None: unclipped)."""
+    reward_scale: float = 0.02
+    """Rewards are multiplied by this before GAE (the policy dt, as legged_gym does), so that
+    returns, values and the critic's loss stay of order 1 next to the policy loss."""
+
+    def __post_init__(self):
+        for name in ("steps_per_env", "epochs", "minibatches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
+            raise ValueError("gamma must lie in (0, 1] and lmbda in [0, 1]")
+
+
+def make_advantage(value_module, ppo: PPOConfig) -> GAE:
+    """GAE(γ, λ) over ``[N, T]`` batches (time last): writes ``advantage`` and ``value_target``.
+
+    A terminated step does not bootstrap; a truncated one (time limit) bootstraps from the value
+    of its true next observation; both cut the λ-trace.
+    """
+    return GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=value_module, average_gae=False)
+
+
+def explained_variance(value: torch.Tensor, target: torch.Tensor) -> float:
+    """``1 - Var(target - value) / Var(target)`` (1: perfect, 0: no better than the mean)."""
+    var = target.var()
+    return float(1.0 - (target - value).var() / var) if var > 0 else float("nan")
+
+
+def gaussian_kl(loc_old, scale_old, loc_new, scale_new) -> torch.Tensor:
+    """KL(old ‖ new) of diagonal Gaussians, summed over the action dims → ``[...]``."""
+    return (torch.log(scale_new / scale_old)
+            + (scale_old.square() + (loc_old - loc_new).square()) / (2 * scale_new.square()) - 0.5).sum(-1)
+
+
+class EpisodeTracker:
+    """Per-env running return, length and forward speed; statistics of episodes that ended."""
+
+    def __init__(self, num_envs: int):
+        self.ret = torch.zeros(num_envs)
+        self.length = torch.zeros(num_envs)
+        self.finished_returns: list[float] = []
+        self.finished_lengths: list[float] = []
+        self.finished_falls: list[float] = []
+
+    def update(self, reward: torch.Tensor, done: torch.Tensor, terminated: torch.Tensor) -> None:
+        """``reward, done, terminated``: ``[N, T]`` of one batch (time along dim 1)."""
+        for t in range(reward.shape[1]):  # T steps, vectorised over envs
+            self.ret += reward[:, t]
+            self.length += 1
+            d = done[:, t]
+            if d.any():
+                self.finished_returns += self.ret[d].tolist()
+                self.finished_lengths += self.length[d].tolist()
+                self.finished_falls += terminated[:, t][d].float().tolist()
+                self.ret[d] = 0.0
+                self.length[d] = 0.0
+
+    def pop(self) -> dict[str, float]:
+        out = {}
+        if self.finished_returns:
+            out = {"episode_return": sum(self.finished_returns) / len(self.finished_returns),
+                   "episode_length": sum(self.finished_lengths) / len(self.finished_lengths),
+                   "fall_rate": sum(self.finished_falls) / len(self.finished_falls),
+                   "episodes": float(len(self.finished_returns))}
+        self.finished_returns, self.finished_lengths, self.finished_falls = [], [], []
+        return out
+
+    def state_dict(self) -> dict:
+        return {"ret": self.ret.clone(), "length": self.length.clone()}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.ret, self.length = s["ret"].clone(), s["length"].clone()
+
+
+class PPOTrainer:
+    """One training stage: env, networks, loss, optimiser, collector."""
+
+    def __init__(self, task: TaskConfig, ppo: PPOConfig = PPOConfig(), networks: NetworkConfig = NetworkConfig(),
+                 *, device: str | torch.device = "cpu", actor: Actor | None = None, critic: Critic | None = None,
+                 log_std: torch.Tensor | None = None):
+        self.task, self.ppo, self.device = task, ppo, torch.device(device)
+        self.env = make_env(task)
+        self.num_envs = task.env.num_envs
+        self.actor_net = (actor or Actor(networks)).to(self.device)
+        self.critic_net = (critic or Critic(networks)).to(self.device)
+        self.policy = make_actor(self.actor_net, init_log_std=networks.init_log_std).to(self.device)
+        if log_std is not None:
+            self.log_std_param.data.copy_(log_std)
+        self.value = make_critic(self.critic_net).to(self.device)
+        self.loss = ClipPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon,
+                                entropy_coeff=ppo.entropy_coeff, critic_coeff=ppo.critic_coeff,
+                                loss_critic_type="l2", normalize_advantage=True, clip_value=ppo.clip_value)
+        self.gae = make_advantage(self.value, ppo)
+        params = list(self.policy.parameters()) + list(self.value.parameters())
+        self.optimizer = torch.optim.Adam(_unique(params), lr=ppo.learning_rate)
+        self.learning_rate = ppo.learning_rate
+        self.frames_per_batch = self.num_envs * ppo.steps_per_env
+        self.collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
+                                   device="cpu", policy_device=self.device, env_device="cpu",
+                                   storing_device="cpu", auto_register_policy_transforms=False,
+                                   exploration_type=ExplorationType.RANDOM)
+        self._iterator = iter(self.collector)
+        self.generator = torch.Generator().manual_seed(task.seed + 17)
+        self.episodes = EpisodeTracker(self.num_envs)
+        self.iterations = 0
+        self.env_steps = 0
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def log_std_param(self) -> torch.nn.Parameter:
+        return next(p for n, p in self.policy.named_parameters() if "scale" in n or "log" in n)
+
+    def curriculum_metrics(self) -> dict[str, float]:
+        t = self.env.transform
+        out = {}
+        for tr in t:
+            if tr.__class__.__name__ == "VelocityCommand":
+                out["command_coverage"] = tr.curriculum.coverage
+                out["command_max_vx"] = tr.curriculum.max_forward()
+            if tr.__class__.__name__ == "DensityCurriculumTransform":
+                out["density_mean"] = float(tr.curriculum.density.mean())
+        return out
+
+    # ------------------------------------------------------------------ one iteration
+    def iteration(self) -> dict[str, float]:
+        """Collect one batch and update; returns the iteration's metrics."""
+        t0 = time.perf_counter()
+        data = next(self._iterator)  # [N, T]
+        t_collect = time.perf_counter() - t0
+        n, T = data.batch_size
+        nxt = data["next"]
+        self.episodes.update(nxt["reward"][..., 0], nxt["done"][..., 0], nxt["terminated"][..., 0])
+        metrics = self._batch_metrics(data)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            data = data.to(self.device)
+            data["next", "reward"] = data["next", "reward"] * self.ppo.reward_scale
+            self.gae(data)
+        update = self._update(data.reshape(-1))
+        self._update_normalizers(data)
+        t_update = time.perf_counter() - t1
+        self.iterations += 1
+        self.env_steps += n * T
+        metrics.update(update)
+        metrics.update(self.episodes.pop())
+        metrics.update(self.curriculum_metrics())
+        metrics.update({"iteration": self.iterations, "env_steps": self.env_steps, "collect_s": t_collect,
+                        "update_s": t_update, "steps_per_s": n * T / (t_collect + t_update),
+                        "collect_steps_per_s": n * T / t_collect, "learning_rate": self.learning_rate})
+        return metrics
+
+    def _batch_metrics(self, data: TensorDictBase) -> dict[str, float]:
+        nxt = data["next"]
+        out = {"reward": float(nxt["reward"].mean())}
+        for name in nxt[REWARD_TERMS].keys():
+            out[f"reward/{name}"] = float(nxt[REWARD_TERMS, name].mean())
+        vel = nxt[ob.LIN_VEL_TARGET]
+        cmd = nxt[keys.COMMAND]
+        out["forward_velocity"] = float(vel[..., 0].mean())
+        out["command_vx"] = float(cmd[..., 0].mean())
+        out["velocity_error"] = float((vel[..., :2] - cmd[..., :2]).norm(dim=-1).mean())
+        swing = nxt[keys.FOOT_SWING].float()
+        hits = nxt[keys.FOOT_OBSTACLE_CONTACT].float()
+        out["foot_obstacle_rate"] = float(hits.mean())
+        out["body_contact_rate"] = float(nxt[keys.BODY_CONTACT].float().any(-1).float().mean())
+        out["swing_fraction"] = float(swing.mean())
+        return out
+
+    def _update(self, flat: TensorDictBase) -> dict[str, float]:
+        ppo = self.ppo
+        size = flat.shape[0]
+        mb = size // ppo.minibatches
+        sums: dict[str, float] = {}
+        count = 0
+        old_loc, old_scale = flat["loc"], flat["scale"]
+        for _ in range(ppo.epochs):
+            perm = torch.randperm(size, generator=self.generator)
+            for k in range(ppo.minibatches):
+                idx = perm[k * mb:(k + 1) * mb].to(self.device)
+                batch = flat[idx]
+                losses = self.loss(batch)
+                v_hat = self.actor_net.estimate_velocity(batch[ob.OBS_PROPRIO])
+                estimator = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
+                total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
+                    + ppo.estimator_coeff * estimator
+                self.optimizer.zero_grad()
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"],
+                                                           ppo.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    loc, scale = self._dist_params(batch)
+                    kl = float(gaussian_kl(old_loc[idx], old_scale[idx], loc, scale).mean())
+                self._adapt_lr(kl)
+                losses = losses.detach()
+                step = {"loss_objective": float(losses["loss_objective"]), "loss_critic": float(losses["loss_critic"]),
+                        "loss_entropy": float(losses["loss_entropy"]), "estimator_mse": float(estimator.detach()),
+                        "approx_kl": kl, "clip_fraction": float(losses.get("clip_fraction", torch.tensor(float("nan")))),
+                        "entropy": float(losses.get("entropy", torch.tensor(float("nan")))),
+                        "grad_norm": float(grad_norm)}
+                for key, v in step.items():
+                    sums[key] = sums.get(key, 0.0) + v
+                count += 1
+        out = {k: v / count for k, v in sums.items()}
+        with torch.no_grad():
+            out["explained_variance"] = explained_variance(flat["state_value"].reshape(-1),
+                                                           flat["value_target"].reshape(-1))
+            out["action_std"] = float(torch.exp(self.log_std_param).mean())
+        return out
+
+    def _dist_params(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        dist = self.policy.get_dist(batch)
+        base = getattr(dist, "base_dist", dist)
+        return base.loc, base.scale
+
+    def _adapt_lr(self, kl: float) -> None:
+        ppo = self.ppo
+        if not math.isfinite(kl):
+            return
+        if kl > 2.0 * ppo.desired_kl:
+            self.learning_rate = max(ppo.lr_bounds[0], self.learning_rate / 1.5)
+        elif kl < 0.5 * ppo.desired_kl:
+            self.learning_rate = min(ppo.lr_bounds[1], self.learning_rate * 1.5)
+        for g in self.optimizer.param_groups:
+            g["lr"] = self.learning_rate
+
+    @torch.no_grad()
+    def _update_normalizers(self, data: TensorDictBase) -> None:
+        a, c = self.actor_net, self.critic_net
+        obs = a.observation(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO], data[ob.OBS_MAPS])
+        a.normalizer.update(obs[..., :ob.VECTOR_DIM])
+        c.normalizer.update(c.vector(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO],
+                                     data[ob.CRITIC_STATE]))
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly: networks, optimiser, env and transform state,
+        the collector's carried step, RNG states, counters (tensors and plain containers only)."""
+        return {
+            "actor": self.actor_net.state_dict(),
+            "critic": self.critic_net.state_dict(),
+            "policy": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "learning_rate": self.learning_rate,
+            "iterations": self.iterations,
+            "env_steps": self.env_steps,
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "episodes": self.episodes.state_dict(),
+            "env": env_state_dict(self.env),
+            "carrier": self.collector._carrier.clone().to_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor_net.load_state_dict(state["actor"])
+        self.critic_net.load_state_dict(state["critic"])
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.learning_rate = state["learning_rate"]
+        self.iterations, self.env_steps = state["iterations"], state["env_steps"]
+        self.generator.set_state(state["generator"])
+        self.episodes.load_state_dict(state["episodes"])
+        load_env_state_dict(self.env, state["env"])
+        carrier = TensorDict.from_dict(state["carrier"], batch_size=self.collector._carrier.batch_size)
+        self.collector._carrier.update(carrier)
+        torch.set_rng_state(state["torch_rng"])
+
+    def close(self) -> None:
+        self.collector.shutdown()
+
+
+def _unique(params):
+    seen, out = set(), []
+    for p in params:
+        if id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out
+
+
+# ---------------------------------------------------------------------- env state (for resume)
+def env_state_dict(env) -> dict:
+    """The transformed env's complete state: the base env's, the transforms' buffers, generators
+    and curricula."""
+    base = env.base_env
+    out = {"base": base.state_dict_full(), "transforms": {}}
+    for i, tr in enumerate(env.transform):
+        entry = {"buffers": {k: v.clone() for k, v in tr.named_buffers() if v is not None}}
+        if getattr(tr, "generator", None) is not None:
+            entry["generator"] = tr.generator.get_state()
+        for attr in ("curriculum",):
+            obj = getattr(tr, attr, None)
+            if obj is not None and hasattr(obj, "state_dict"):
+                entry[attr] = obj.state_dict()
+        extra = getattr(tr, "extra_state", None)
+        if callable(extra):
+            entry["extra"] = extra()
+        out["transforms"][str(i)] = entry
+    return out
+
+
+def load_env_state_dict(env, state: dict) -> None:
+    env.base_env.load_state_dict_full(state["base"])
+    for i, tr in enumerate(env.transform):
+        entry = state["transforms"][str(i)]
+        for name, value in entry["buffers"].items():
+            _set_buffer(tr, name, value.clone())
+        if "generator" in entry:
+            tr.generator.set_state(entry["generator"])
+        if "curriculum" in entry:
+            tr.curriculum.load_state_dict(entry["curriculum"])
+        if "extra" in entry:
+            tr.load_extra_state(entry["extra"])
+
+
+def _set_buffer(module: torch.nn.Module, dotted: str, value: torch.Tensor) -> None:
+    *path, name = dotted.split(".")
+    for p in path:
+        module = getattr(module, p)
+    module._buffers[name] = value
+
+
+@torch.no_grad()
+def deterministic_actions(policy, td: TensorDictBase) -> TensorDictBase:
+    """Mean actions of ``policy`` on ``td`` (evaluation)."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return policy(td)

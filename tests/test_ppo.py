@@ -1,0 +1,90 @@
+"""PPO pieces: GAE against hand-computed 3-step values, terminal vs time-out bootstrapping,
+KL, explained variance, the running normaliser."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from semloco.rl.networks import EmpiricalNormalizer
+from semloco.rl.ppo import PPOConfig, explained_variance, gaussian_kl, make_advantage
+
+GAMMA, LMBDA = 0.9, 0.8
+
+
+def _batch(values, next_values, rewards, terminated, truncated):
+    """One env, 3 steps; the value network returns the observation itself."""
+    f = lambda x: torch.tensor(x, dtype=torch.float32).reshape(1, 3, 1)  # noqa: E731
+    b = lambda x: torch.tensor(x).reshape(1, 3, 1)  # noqa: E731
+    term, trunc = b(terminated), b(truncated)
+    return TensorDict({
+        "obs": f(values),
+        "next": {"obs": f(next_values), "reward": f(rewards), "terminated": term, "truncated": trunc,
+                 "done": term | trunc},
+    }, batch_size=[1, 3])
+
+
+def _advantage(data):
+    value = TensorDictModule(lambda o: o.clone(), in_keys=["obs"], out_keys=["state_value"])
+    make_advantage(value, PPOConfig(gamma=GAMMA, lmbda=LMBDA))(data)
+    return data["advantage"].flatten().tolist(), data["value_target"].flatten().tolist()
+
+
+def test_gae_three_steps_without_episode_end():
+    V, Vn, r = [1.0, 2.0, 3.0], [2.0, 3.0, 4.0], [0.5, -1.0, 2.0]
+    d = [r[t] + GAMMA * Vn[t] - V[t] for t in range(3)]
+    a2 = d[2]
+    a1 = d[1] + GAMMA * LMBDA * a2
+    a0 = d[0] + GAMMA * LMBDA * a1
+    adv, target = _advantage(_batch(V, Vn, r, [False] * 3, [False] * 3))
+    assert adv == pytest.approx([a0, a1, a2], rel=1e-6)
+    assert target == pytest.approx([a0 + 1, a1 + 2, a2 + 3], rel=1e-6)
+
+
+def test_termination_does_not_bootstrap_and_cuts_the_trace():
+    V, Vn, r = [1.0, 2.0, 5.0], [2.0, 9.0, 6.0], [0.5, -1.0, 2.0]  # episode ends at t = 1
+    d0 = r[0] + GAMMA * Vn[0] - V[0]
+    d1 = r[1] - V[1]  # terminal: no γ·V(next)
+    d2 = r[2] + GAMMA * Vn[2] - V[2]  # a new episode
+    adv, _ = _advantage(_batch(V, Vn, r, [False, True, False], [False, False, False]))
+    assert adv == pytest.approx([d0 + GAMMA * LMBDA * d1, d1, d2], rel=1e-6)
+
+
+def test_timeout_bootstraps_from_the_true_next_state_and_cuts_the_trace():
+    V, Vn, r = [1.0, 2.0, 5.0], [2.0, 9.0, 6.0], [0.5, -1.0, 2.0]  # time limit at t = 1
+    d1 = r[1] + GAMMA * 9.0 - V[1]  # bootstrapped from the final observation's value
+    d2 = r[2] + GAMMA * Vn[2] - V[2]
+    d0 = r[0] + GAMMA * Vn[0] - V[0]
+    adv, _ = _advantage(_batch(V, Vn, r, [False, False, False], [False, True, False]))
+    assert adv == pytest.approx([d0 + GAMMA * LMBDA * d1, d1, d2], rel=1e-6)
+
+
+def test_gaussian_kl_hand_computed():
+    loc0, s0 = torch.zeros(1, 2), torch.ones(1, 2)
+    loc1, s1 = torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 2.0]])
+    expected = 0.5 * 1.0 + (math.log(2.0) + 1.0 / 8.0 - 0.5)
+    assert gaussian_kl(loc0, s0, loc1, s1).item() == pytest.approx(expected, rel=1e-6)
+    assert gaussian_kl(loc1, s1, loc1, s1).item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_explained_variance():
+    t = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert explained_variance(t, t) == pytest.approx(1.0)
+    assert explained_variance(torch.full((4,), 2.5), t) == pytest.approx(0.0)
+
+
+def test_normalizer_matches_batch_statistics_and_merges_batches():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1000, 3, generator=g) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0.0])
+    n = EmpiricalNormalizer(3, eps=0.0)
+    n.update(x[:300])
+    n.update(x[300:])
+    assert torch.allclose(n.mean, x.mean(0), atol=1e-5)
+    assert torch.allclose(n.var, x.var(0, unbiased=False), rtol=1e-4)
+    y = n(x)
+    assert torch.allclose(y.mean(0), torch.zeros(3), atol=1e-5)
+    assert torch.allclose(n(x[:, 1:], slice(1, 3)), y[:, 1:])

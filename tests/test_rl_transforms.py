@@ -1,0 +1,173 @@
+"""The RL transforms alone, in a Compose, inside the env under check_env_specs, and batched."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from semloco import keys, robot
+from semloco.envs import EnvConfig, Go2Env
+from semloco.planning.gait import BehaviourParams
+from semloco.rl import observation as ob
+from semloco.rl import rewards as R
+from semloco.rl.commands import CommandConfig, DensityConfig, DensityCurriculum, GridCurriculum, VelocityCommand
+from semloco.rl.task import TaskConfig, ablate, make_env
+from semloco.rl.transforms import MultiplicativeReward, ObservationConfig, PolicyObservation
+
+
+def _state(n: int, g: torch.Generator) -> TensorDict:
+    """A hand-made post-step TensorDict with every key the reward reads."""
+    beh = BehaviourParams().to_vector().expand(n, 13).clone()
+    return TensorDict({
+        keys.BASE_QUAT: torch.tensor([1.0, 0, 0, 0]).expand(n, 4).clone(),
+        keys.BASE_LIN_VEL: torch.rand(n, 3, generator=g),
+        keys.BASE_ANG_VEL: torch.rand(n, 3, generator=g),
+        keys.BASE_POS: torch.rand(n, 3, generator=g),
+        keys.COMMAND: torch.rand(n, 3, generator=g),
+        keys.FOOT_POS: torch.rand(n, 4, 3, generator=g) * 0.1,
+        keys.FOOT_VEL: torch.rand(n, 4, 3, generator=g),
+        keys.FOOT_TARGET_WORLD: torch.rand(n, 4, 2, generator=g) * 0.1,
+        keys.FOOT_SWING: torch.rand(n, 4, generator=g) < 0.3,
+        keys.SWING_PROGRESS: torch.rand(n, 4, generator=g),
+        keys.BEHAVIOUR: beh,
+        keys.JOINT_TORQUE: torch.randn(n, 12, generator=g),
+        keys.JOINT_VEL: torch.randn(n, 12, generator=g),
+        keys.JOINT_POS: robot.default_joint_pos().expand(n, 12).clone(),
+        keys.BODY_CONTACT: torch.rand(n, 13, generator=g) < 0.1,
+        keys.FOOT_CONTACT: torch.rand(n, 4, generator=g) < 0.7,
+        keys.FOOT_OBSTACLE_CONTACT: torch.zeros(n, 4, dtype=torch.bool),
+        keys.PROJECTED_GRAVITY: torch.tensor([0.0, 0.0, -1.0]).expand(n, 3).clone(),
+    }, batch_size=[n])
+
+
+def test_multiplicative_reward_alone_hand_computed():
+    cfg = R.RewardConfig(
+        primary=(R.RewardTerm(R.velocity_tracking_exp, 2.0, ("lin_vel_xy", "command_xy", "ang_vel_z", "command_z"),
+                              {"sigma_lin": 0.25, "sigma_ang": 0.25}),),
+        penalties=(R.RewardTerm(R.joint_torque_l2, 0.1, ("torque",)),),
+        penalty_scale=0.5,
+    )
+    tr = MultiplicativeReward(cfg)
+    nxt = _state(1, torch.Generator().manual_seed(0))
+    nxt[keys.BASE_LIN_VEL] = torch.tensor([[0.3, 0.0, 0.0]])
+    nxt[keys.BASE_ANG_VEL] = torch.tensor([[0.0, 0.0, 0.1]])
+    nxt[keys.COMMAND] = torch.tensor([[0.4, 0.0, 0.0]])
+    nxt[keys.JOINT_TORQUE] = torch.tensor([[1.0, 2.0] + [0.0] * 10])
+    out = tr._step(TensorDict({"action": torch.zeros(1, 12)}, [1]), nxt)
+    r_vel = math.exp(-0.01 / 0.25) + math.exp(-0.01 / 0.25)
+    expected = 2.0 * r_vel * math.exp(-0.5 * 0.1 * 5.0)
+    assert out["reward"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["reward_terms", "joint_torque_l2"].item() == pytest.approx(0.5, rel=1e-6)
+    assert out["reward_terms", "primary"].item() == pytest.approx(2.0 * r_vel, rel=1e-6)
+
+
+def test_multiplicative_reward_guards_nan_and_checks_shapes():
+    bad = R.RewardConfig(primary=(R.RewardTerm(R.joint_torque_l2, 1.0, ("torque",)),), penalties=())
+    tr = MultiplicativeReward(bad)
+    nxt = _state(2, torch.Generator().manual_seed(1))
+    nxt[keys.JOINT_TORQUE][1, 0] = float("nan")
+    out = tr._step(TensorDict({"action": torch.zeros(2, 12)}, [2]), nxt)
+    assert torch.isfinite(out["reward"]).all() and out["reward"][1].item() == 0.0
+    assert tr.nan_counts["joint_torque_l2"] == 1
+
+    def wrong_shape(torque):
+        return torque  # [N, 12] instead of [N]
+
+    tr = MultiplicativeReward(R.RewardConfig(primary=(R.RewardTerm(wrong_shape, 1.0, ("torque",)),), penalties=()))
+    with pytest.raises(ValueError, match="wrong_shape returned shape"):
+        tr._step(TensorDict({"action": torch.zeros(2, 12)}, [2]), _state(2, torch.Generator().manual_seed(1)))
+
+
+def test_reward_is_batched_consistently():
+    g = torch.Generator().manual_seed(3)
+    nxt = _state(6, g)
+    action = torch.randn(6, 12, generator=g)
+    full = MultiplicativeReward()._step(TensorDict({"action": action}, [6]), nxt.clone())["reward"]
+    for i in range(6):
+        one = MultiplicativeReward()._step(TensorDict({"action": action[i:i + 1]}, [1]), nxt[i:i + 1].clone())["reward"]
+        assert torch.allclose(one, full[i:i + 1], rtol=1e-6)
+
+
+def test_policy_observation_alone_shifts_the_action_history():
+    tr = PolicyObservation(ObservationConfig(noise=False))
+    n = 2
+    td = _state(n, torch.Generator().manual_seed(4))
+    td[keys.MAPS] = torch.zeros(n, 2, 30, 24)
+    td[keys.MAPS][:, 0, 0, 0] = 1.0  # 1 m tall: clipped to 0.3 m, × 5
+    td[keys.MAPS][:, 1, 0, 0] = 0.7
+    reset = tr._reset(None, td.clone())
+    assert (reset[ob.OBS_PROPRIO][:, -24:] == 0).all()
+    a1, a2 = torch.ones(n, 12), 2 * torch.ones(n, 12)
+    s1 = tr._step(TensorDict({"action": a1}, [n]), td.clone())
+    s2 = tr._step(TensorDict({"action": a2}, [n]), td.clone())
+    assert torch.equal(s1[ob.OBS_PROPRIO][:, -24:-12], a1) and (s1[ob.OBS_PROPRIO][:, -12:] == 0).all()
+    assert torch.equal(s2[ob.OBS_PROPRIO][:, -24:-12], a2) and torch.equal(s2[ob.OBS_PROPRIO][:, -12:], a1)
+    assert torch.allclose(s2[ob.OBS_PROPRIO][:, :3], td[keys.BASE_ANG_VEL] * 0.25)
+    assert s2[ob.OBS_MAPS][0, 0, 0, 0].item() == pytest.approx(1.5)
+    assert s2[ob.OBS_MAPS][0, 1, 0, 0].item() == pytest.approx(0.7)
+    assert torch.allclose(s2[ob.OBS_COMMAND], td[keys.COMMAND] * torch.tensor([2.0, 2.0, 0.25]))
+
+
+def test_grid_curriculum_grows_around_well_tracked_cells():
+    cfg = CommandConfig(ranges=((-1.0, 1.0), (-1.0, 1.0), (-1.0, 1.0)), initial=((0.0, 0.25), (0.0, 0.25), (0.0, 0.25)),
+                        bins=(8, 8, 8))
+    cur = GridCurriculum(cfg)
+    assert int((cur.weights > 0).sum()) == 1  # exactly the cell [0, 0.25)^3
+    cmd, cell = cur.sample(100, torch.Generator().manual_seed(0))
+    assert ((cmd >= 0) & (cmd <= 0.25)).all()
+    cur.update(cell[:1], torch.tensor([0.9]), torch.tensor([0.9]))
+    assert int((cur.weights > 0).sum()) == 27 and cur.weights.max() == 1.0
+    assert torch.isclose(cur.weights[cur.weights > 0].min(), torch.tensor(0.2))
+    before = cur.weights.clone()
+    cur.update(cell[:1], torch.tensor([0.5]), torch.tensor([0.9]))  # below the threshold: nothing
+    assert torch.equal(before, cur.weights)
+
+
+def test_density_curriculum_moves_levels_by_tracking():
+    d = DensityCurriculum(DensityConfig(start=2.0, maximum=10.0, levels=5), num_envs=3)
+    assert d.density.tolist() == [2.0, 2.0, 2.0]
+    d.update(torch.tensor([True, True, False]), torch.tensor([0.9, 0.1, 0.9]))
+    assert d.density.tolist() == [4.0, 2.0, 2.0]
+
+
+def _small_task(**kw) -> TaskConfig:
+    env = EnvConfig(num_envs=3, nthread=1, obstacle_mode="virtual", density=8.0)
+    return replace(TaskConfig(env=env), **kw)
+
+
+@pytest.mark.parametrize("slim", [True, False])
+def test_full_chain_passes_check_env_specs(slim):
+    check_env_specs(make_env(_small_task(slim_output=slim)))
+
+
+@pytest.mark.parametrize("ablation", ["blind", "strict-clearance", "no-semantic"])
+def test_ablation_chains_pass_check_env_specs(ablation):
+    env = make_env(ablate(_small_task(), ablation))
+    check_env_specs(env)
+    td = env.rollout(3)
+    if ablation == "blind":
+        assert (td[ob.OBS_MAPS] == 0).all() and (td["next", "reward_terms", "foothold_tracking_exp"] == 0).all()
+    if ablation == "no-semantic":
+        assert (td[ob.OBS_MAPS][:, :, 1] == 0).all()
+
+
+def test_velocity_command_in_a_compose_on_the_real_env():
+    base = Go2Env(EnvConfig(num_envs=4, nthread=1, obstacle_mode="none"))
+    env = TransformedEnv(base, Compose(VelocityCommand(CommandConfig(fixed=(0.4, 0.0, 0.1)))))
+    check_env_specs(env)
+    td = env.rollout(5)
+    assert torch.allclose(td["next", keys.COMMAND], torch.tensor([0.4, 0.0, 0.1]))
+
+
+def test_density_curriculum_transform_sets_the_env_density():
+    task = _small_task(density=DensityConfig(start=1.0, maximum=9.0, levels=3))
+    env = make_env(task)
+    env.reset()
+    assert torch.allclose(env.base_env.density, torch.tensor(1.0))
+    check_env_specs(env)
