@@ -22,10 +22,11 @@ class ClutterStandIn(EnvBase):
     """A robot base gliding over catalogue clutter: emits the raw-state keys of semloco.keys.
 
     Action (v_x, v_y, omega_z) in the heading frame, 50 Hz. Env ``i`` terminates after
-    ``episode_length[i]`` steps; a reset puts its base back at the origin and lays new clutter.
+    ``episode_length[i]`` steps; a reset puts its base back at the origin and lays new clutter
+    (or ``fixed_obstacles``, obstacle tensors ``[1, K, ...]`` repeated in every env).
     """
 
-    def __init__(self, num_envs=4, num_slots=16, episode_length=None, seed=0):
+    def __init__(self, num_envs=4, num_slots=16, episode_length=None, seed=0, fixed_obstacles=None):
         super().__init__(batch_size=torch.Size([num_envs]))
         n, k = num_envs, num_slots
         self.num_slots = k
@@ -47,9 +48,12 @@ class ClutterStandIn(EnvBase):
         done = Categorical(2, shape=(n, 1), dtype=torch.bool)
         self.full_done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=(n,))
         self._set_seed(seed)
+        self.fixed_obstacles = fixed_obstacles
         self.pose = torch.zeros(n, 3)
         self.steps = torch.zeros(n, 1, dtype=torch.long)
         self.obstacles = random_obstacles(n, k, density=15.0, radius=1.0, generator=self.rng)
+        if fixed_obstacles is not None:
+            self.obstacles = {key: v.expand_as(self.obstacles[key]).clone() for key, v in fixed_obstacles.items()}
 
     def _set_seed(self, seed):
         self.rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
@@ -64,6 +68,8 @@ class ClutterStandIn(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(n)
         fresh = random_obstacles(n, self.num_slots, density=15.0, radius=1.0, generator=self.rng)
+        if self.fixed_obstacles is not None:
+            fresh = {key: v.expand_as(fresh[key]).clone() for key, v in self.fixed_obstacles.items()}
         for key in OBSTACLE_KEYS:
             m = mask.view((n,) + (1,) * (fresh[key].ndim - 1))
             self.obstacles[key] = torch.where(m, fresh[key], self.obstacles[key])
@@ -140,6 +146,7 @@ def test_alone_on_a_bare_tensordict_gives_ground_truth():
     ("true", None),
     ("sensor", SensorConfig()),
     ("sensor", SensorConfig.realistic()),
+    ("sensor", SensorConfig.realistic(points_per_cell=2, latency_steps=0)),
 ])
 def test_check_env_specs(source, sensor):
     env = TransformedEnv(ClutterStandIn(num_envs=3), TerrainMaps(source=source, sensor=sensor))
@@ -180,6 +187,26 @@ def test_sensor_defaults_reproduce_ground_truth():
         assert torch.equal(maps[:, 0], true[:, 0])
         # A perfect segmenter: exact up to the fusion's probability floor (1e-4 per class).
         assert torch.allclose(maps[:, 1], true[:, 1], atol=C * 1e-4)
+
+
+def test_sub_cell_points_fuse_into_the_cell_that_holds_them():
+    # 2 x 2 points per cell, a perfect segmenter, the robot at the origin facing +x. A tablet
+    # (cost 1) spans x in [0.126, 0.326], y in [-0.0749, 0.0749]. Map cell (17, 12) has its
+    # centre at (0.125, 0.025), outside the box (ground truth 0), and its points at x = 0.1125
+    # (floor) and x = 0.1375 (tablet): two votes each, so the fused cell is 50 % tablet: cost 0.5.
+    # Cell (18, 12), centre (0.175, 0.025), has all 4 points on the tablet: cost 1.
+    tablet = {
+        keys.OBSTACLE_AABB: torch.tensor([[[0.126, -0.0749, 0.326, 0.0749]]]),
+        keys.OBSTACLE_HEIGHT: torch.tensor([[0.007]]), keys.OBSTACLE_COST: torch.tensor([[1.0]]),
+        keys.OBSTACLE_LABEL: torch.tensor([[4]]), keys.OBSTACLE_VALID: torch.tensor([[True]]),
+    }
+    base = ClutterStandIn(num_envs=1, num_slots=1, fixed_obstacles=tablet)
+    td = TransformedEnv(base, TerrainMaps("sensor", sensor=SensorConfig(points_per_cell=2))).reset()
+    sem, true = td[keys.MAPS][0, 1], td[keys.MAPS_TRUE][0, 1]
+    assert true[17, 12] == 0 and true[18, 12] == 1
+    assert sem[17, 12].item() == pytest.approx(0.5, abs=2e-3)
+    assert sem[18, 12].item() == pytest.approx(1.0, abs=2e-3)
+    assert sem[15, 12].item() == pytest.approx(0.0, abs=2e-3)
 
 
 def test_sensor_modalities_zero_the_other_channel():
@@ -244,3 +271,14 @@ def test_noisy_sensor_hides_flat_objects_in_elevation():
     td = env.reset()
     err = td[keys.MAPS][:, 0] - td[keys.MAPS_TRUE][:, 0]
     assert err.std().item() == pytest.approx(math.hypot(0.01, 0.005), rel=0.35)
+
+
+def test_inside_go2env():
+    go2 = pytest.importorskip("semloco.envs.go2_env")
+    base = go2.Go2Env(go2.EnvConfig(num_envs=2, density=10.0, nthread=1, obstacle_mode="rigid", seed=0))
+    env = TransformedEnv(base, Compose(StepCounter(), TerrainMaps("sensor", sensor=SensorConfig.realistic())))
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    assert torch.equal(td[keys.MAPS_TRUE], truth(td))
+    assert (td[keys.MAPS_TRUE][:, 0] > 0).any() and (td[keys.MAPS_TRUE][:, 1] > 0).any()
+    env.close()

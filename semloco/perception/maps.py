@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import torch
 
-from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
+from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE, heading_to_world
 
 # Cell-index slack (in cells) when computing each box's candidate window, so that a cell centre
 # lying exactly on a box edge is still tested; the exact inside test decides.
@@ -173,10 +173,9 @@ def sample_map_layers(
     # World coordinates of every cell centre, [N, X*Y] each.
     cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
     centres = grid.cell_centres(dtype, device).reshape(1, -1, 2)
-    cell_wxy = torch.stack([
-        base_pose[:, 0:1] + cos * centres[..., 0] - sin * centres[..., 1],
-        base_pose[:, 1:2] + sin * centres[..., 0] + cos * centres[..., 1],
-    ], dim=-1).reshape(-1, 2)
+    # (semloco.geometry's own transform, so that a cell is covered exactly when the world point
+    # other modules compute for it lies in the box.)
+    cell_wxy = heading_to_world(centres.expand(n, -1, -1), base_pose).reshape(-1, 2)
 
     # Each box's footprint in the heading frame: centre (u, v), half extents of its rotated
     # bounding rectangle (eu, ev); hence the range of cell indices it can reach.

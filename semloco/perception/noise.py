@@ -78,11 +78,12 @@ class SensorConfig:
         """Plausible values for a head-mounted RGB-ToF module on a Go2 (not measured figures).
 
         1 cm cell noise, 5 mm frame offset, 30 % of edge cells lost, 10 Hz frames arriving
-        60 ms late, an 80 %-accurate segmenter with 4 points per cell.
+        60 ms late, an 80 %-accurate segmenter with one point per cell (``points_per_cell=2``
+        fuses 4 points per cell per frame at about 4 times the cost).
         """
         values = dict(
             elevation_noise_std=0.01, elevation_offset_std=0.005, edge_dropout_prob=0.3,
-            update_period=5, latency_steps=3, segmenter_accuracy=0.8, points_per_cell=2,
+            update_period=5, latency_steps=3, segmenter_accuracy=0.8, points_per_cell=1,
         )
         values.update(overrides)
         return cls(**values)
