@@ -1,0 +1,365 @@
+"""Raibert footholds and the semantic grid search: hand-computed cases, invariances, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from semloco.geometry import MAP_SHAPE, heading_to_world, rotate_2d
+from semloco.planning import (
+    box_collisions,
+    elevation_above_ground,
+    map_collisions,
+    nominal_footholds,
+    predict_base_pose,
+    raibert_footholds,
+    search_footholds,
+    search_footholds_on_map,
+)
+
+NOMINAL = nominal_footholds(torch.tensor(0.28), torch.tensor(0.45))   # FL (0.225, 0.14) …
+F, D = torch.tensor(2.0), torch.tensor(0.75)                          # T/2 = d/(2f) = 0.1875 s
+NO_BOX = (torch.zeros(1, 4), torch.zeros(1, dtype=torch.bool))
+
+
+def raibert(command):
+    return raibert_footholds(NOMINAL, torch.tensor(command), F, D)
+
+
+def boxes_of(*rows):
+    boxes = torch.tensor(rows, dtype=torch.float32)
+    return boxes, torch.ones(len(rows), dtype=torch.bool)
+
+
+def around(point, half_x, half_y):
+    """World box (x_min, y_min, x_max, y_max) centred on ``point``."""
+    x, y = float(point[0]), float(point[1])
+    return (x - half_x, y - half_y, x + half_x, y + half_y)
+
+
+# ------------------------------------------------------------------------------------ Raibert
+def test_raibert_linear_offsets_match_hand_values():
+    p = raibert((0.4, 0.1, 0.0))
+    expected = NOMINAL + torch.tensor([0.1875 * 0.4, 0.1875 * 0.1])
+    torch.testing.assert_close(p, expected)
+    torch.testing.assert_close(p[0], torch.tensor([0.3, 0.15875]))
+
+
+def test_raibert_yaw_rate_steps_front_feet_left_and_rear_feet_right_when_turning_left():
+    p = raibert((0.0, 0.0, 1.0)) - NOMINAL          # ω_z > 0: counter-clockwise
+    lateral = 0.1875 * 1.0 * 0.225
+    torch.testing.assert_close(p[:, 0], torch.zeros(4))
+    torch.testing.assert_close(p[:, 1], torch.tensor([lateral, lateral, -lateral, -lateral]))
+    right_turn = raibert((0.0, 0.0, -1.0)) - NOMINAL
+    assert (right_turn[:2, 1] < 0).all() and (right_turn[2:, 1] > 0).all()
+
+
+def test_raibert_broadcasts_per_env_frequency_and_duty():
+    nominal = NOMINAL.expand(3, 4, 2)
+    command = torch.tensor([[0.4, 0.0, 0.0]]).expand(3, 3)
+    p = raibert_footholds(nominal, command, torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0.5, 0.75, 0.6]))
+    stance_half = torch.tensor([0.25, 0.1875, 0.1])
+    torch.testing.assert_close(p[:, 0, 0], 0.225 + 0.4 * stance_half)
+
+
+def test_raibert_rejects_bad_input():
+    with pytest.raises(ValueError, match="nominal_xy"):
+        raibert_footholds(torch.zeros(3, 2), torch.zeros(3), F, D)
+    with pytest.raises(ValueError, match="command"):
+        raibert_footholds(NOMINAL, torch.zeros(2), F, D)
+    with pytest.raises(ValueError, match="frequency"):
+        raibert_footholds(NOMINAL, torch.zeros(3), torch.tensor(0.0), D)
+    with pytest.raises(ValueError, match="duty"):
+        raibert_footholds(NOMINAL, torch.zeros(3), F, torch.tensor(1.0))
+    with pytest.raises(ValueError, match="broadcast"):
+        raibert_footholds(NOMINAL.expand(3, 4, 2), torch.zeros(2, 3), F, D)
+
+
+# ------------------------------------------------------------------------------------ touchdown pose
+def test_predict_base_pose_straight_line_and_exact_arc():
+    start = torch.tensor([1.0, 2.0, 0.0])
+    torch.testing.assert_close(predict_base_pose(start, torch.tensor([0.4, 0.0, 0.0]), 0.5),
+                               torch.tensor([1.2, 2.0, 0.0]))
+    # v = 1 m/s, ω = 1 rad/s for a quarter turn: a unit-radius arc centred one metre to the left.
+    arc = predict_base_pose(torch.zeros(3), torch.tensor([1.0, 0.0, 1.0]), math.pi / 2)
+    torch.testing.assert_close(arc, torch.tensor([1.0, 1.0, math.pi / 2]))
+    # Sideways velocity, base facing +y: moves along -x.
+    side = predict_base_pose(torch.tensor([0.0, 0.0, math.pi / 2]), torch.tensor([0.0, 0.5, 0.0]), 2.0)
+    torch.testing.assert_close(side, torch.tensor([-1.0, 0.0, math.pi / 2]))
+
+
+def test_predict_base_pose_is_continuous_at_zero_yaw_rate_and_composes():
+    start = torch.tensor([0.3, -0.2, 0.5])
+    tiny = predict_base_pose(start, torch.tensor([0.5, 0.2, 1e-7]), 0.4)
+    zero = predict_base_pose(start, torch.tensor([0.5, 0.2, 0.0]), 0.4)
+    torch.testing.assert_close(tiny, zero)
+    command = torch.tensor([0.5, -0.1, 0.8])
+    twice = predict_base_pose(predict_base_pose(start, command, 0.15), command, 0.25)
+    torch.testing.assert_close(twice, predict_base_pose(start, command, 0.4))
+
+
+# ------------------------------------------------------------------------------------ grid search
+def test_no_obstacle_keeps_the_raibert_points():
+    p = raibert((0.4, 0.0, 0.2))
+    res = search_footholds(p, torch.tensor([1.0, -1.0, 0.4]), *NO_BOX)
+    torch.testing.assert_close(res.target, p)
+    assert torch.equal(res.cost, torch.zeros(4)) and res.safe.all()
+
+
+def test_box_on_the_raibert_point_shortens_the_stride_first():
+    p = raibert((0.4, 0.0, 0.0))                               # FL at (0.3, 0.14)
+    boxes = boxes_of(around(p[0], 0.01, 0.01))                 # dilated: ±0.032 m
+    res = search_footholds(p, torch.zeros(3), *boxes)
+    # Δx ∈ {-0.02, 0, 0.02} collide; Δx = -0.04 costs 0.5·0.04 = 0.02, less than any Δy ≠ 0.
+    torch.testing.assert_close(res.target[0], torch.tensor([0.26, 0.14]))
+    torch.testing.assert_close(res.cost, torch.tensor([0.02, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(res.target[1:], p[1:])
+    assert res.safe.all()
+
+
+def test_box_on_the_raibert_point_with_a_yawed_base():
+    pose = torch.tensor([1.0, -2.0, 0.7])
+    p = raibert((0.4, 0.0, 0.0))
+    world = heading_to_world(p, pose)
+    res = search_footholds(p, pose, *boxes_of(around(world[0], 0.01, 0.01)))
+    # In world, Δx = -0.04 moves by (-0.0306, -0.0258): still within the dilated ±0.032 box;
+    # Δx = -0.06 moves by (-0.0459, -0.0387): free, cost 0.5·0.06 = 0.03.
+    torch.testing.assert_close(res.target[0], torch.tensor([0.24, 0.14]))
+    torch.testing.assert_close(res.cost[0], torch.tensor(0.03))
+
+
+def test_forward_step_is_preferred_to_a_sideways_one():
+    p = raibert((0.4, 0.0, 0.0))
+    # A box behind and over the Raibert point: the stride can only be lengthened or moved aside.
+    x, y = p[0].tolist()
+    res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.2, y - 0.01, x + 0.01, y + 0.01)))
+    torch.testing.assert_close(res.target[0], torch.tensor([x + 0.04, y]))  # +0.032 edge → +0.04
+    torch.testing.assert_close(res.cost[0], torch.tensor(0.04))
+
+
+def test_long_obstacle_across_the_stride_forces_a_sideways_step_outward():
+    p = raibert((0.4, 0.0, 0.0))
+    cable_fl = around(p[0], 0.3, 0.005)                        # along x, dilated ±0.027 in y
+    cable_fr = around(p[1], 0.3, 0.005)
+    res = search_footholds(p, torch.zeros(3), *boxes_of(cable_fl, cable_fr))
+    # Δy = ±0.04 tie (cost 0.4): equal distance, so the outward side wins (left leg +y, right -y).
+    torch.testing.assert_close(res.target[0], p[0] + torch.tensor([0.0, 0.04]))
+    torch.testing.assert_close(res.target[1], p[1] + torch.tensor([0.0, -0.04]))
+    torch.testing.assert_close(res.cost[:2], torch.tensor([0.4, 0.4]))
+    assert res.safe.all()
+
+
+def test_ties_go_to_the_candidate_nearest_the_raibert_point():
+    p = raibert((0.0, 0.0, 0.0))
+    # Equal weights forward and backward: Δx = ±0.04 would tie; w_x⁺ = 2 w_x⁻ makes
+    # Δx = +0.02 (cost 0.02) and Δx = -0.04 (cost 0.02) tie: the nearer, +0.02, wins.
+    x, y = p[0].tolist()
+    res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.03, y - 0.01, x - 0.023, y + 0.01)),
+                           foot_radius=0.0)
+    assert res.cost[0] == 0.0                                  # centre still free
+    res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.025, y - 0.01, x + 0.005, y + 0.01)),
+                           foot_radius=0.0)
+    # Blocked: Δx ∈ {-0.02, 0}. Candidates of cost 0.02: Δx = +0.02 (1 step) and -0.04 (2 steps).
+    torch.testing.assert_close(res.target[0], torch.tensor([x + 0.02, y]))
+    torch.testing.assert_close(res.cost[0], torch.tensor(0.02))
+
+
+def test_a_wall_across_the_whole_grid_is_unsafe():
+    p = raibert((0.4, 0.0, 0.0))                               # FL grid x ∈ [0.22, 0.38], y ∈ [0.06, 0.22]
+    wall = (0.1, 0.0, 0.5, 0.4)                                # FR's grid stays clear (y ≤ -0.04)
+    res = search_footholds(p, torch.zeros(3), *boxes_of(wall))
+    assert res.safe.tolist() == [False, True, True, True]
+    torch.testing.assert_close(res.target[0], p[0])            # all collide: the nominal point
+    torch.testing.assert_close(res.cost[0], torch.tensor(1000.0))
+
+
+def test_invalid_boxes_are_ignored():
+    p = raibert((0.4, 0.0, 0.0))
+    boxes = torch.tensor([around(p[0], 0.01, 0.01)])
+    res = search_footholds(p, torch.zeros(3), boxes, torch.tensor([False]))
+    torch.testing.assert_close(res.target, p)
+
+
+def random_scene(n, generator, dtype=torch.float64):
+    """Poses, Raibert points and boxes crowded around the feet."""
+    pose = torch.empty(n, 3, dtype=dtype)
+    pose[:, :2] = 4 * torch.rand(n, 2, generator=generator, dtype=dtype) - 2
+    pose[:, 2] = (2 * torch.rand(n, generator=generator, dtype=dtype) - 1) * math.pi
+    command = torch.stack([0.6 * torch.rand(n, generator=generator, dtype=dtype),
+                           0.2 * torch.rand(n, generator=generator, dtype=dtype) - 0.1,
+                           torch.rand(n, generator=generator, dtype=dtype) - 0.5], -1)
+    p = raibert_footholds(NOMINAL.to(dtype).expand(n, 4, 2), command, F.to(dtype), D.to(dtype))
+    k = 24
+    centre = pose[:, None, :2] + 0.7 * (2 * torch.rand(n, k, 2, generator=generator, dtype=dtype) - 1)
+    half = 0.005 + 0.11 * torch.rand(n, k, 2, generator=generator, dtype=dtype)
+    boxes = torch.cat([centre - half, centre + half], -1)
+    valid = torch.rand(n, k, generator=generator) < 0.9
+    return p, pose, boxes, valid
+
+
+def rotate_scene(pose, boxes, quarter_turns, pivot, shift):
+    """Rotate poses and world boxes by a multiple of 90° about ``pivot``, then translate."""
+    angle = torch.tensor(quarter_turns * math.pi / 2, dtype=pose.dtype)
+    xy = rotate_2d(pose[:, :2] - pivot, angle) + pivot + shift
+    new_pose = torch.cat([xy, (pose[:, 2:] + angle + math.pi) % (2 * math.pi) - math.pi], -1)
+    corners = torch.stack([boxes[..., :2], boxes[..., 2:]], -2)              # [N, K, 2, 2]
+    moved = rotate_2d(corners - pivot, angle) + pivot + shift
+    new_boxes = torch.cat([moved.amin(-2), moved.amax(-2)], -1)
+    return new_pose, new_boxes
+
+
+@pytest.mark.parametrize("quarter_turns", [1, 2, -1])
+def test_rotating_scene_and_base_together_rotates_targets_and_keeps_costs(quarter_turns):
+    generator = torch.Generator().manual_seed(7)
+    p, pose, boxes, valid = random_scene(400, generator)
+    pivot = torch.tensor([0.3, -0.8], dtype=torch.float64)
+    shift = torch.tensor([5.0, 2.0], dtype=torch.float64)
+    res = search_footholds(p, pose, boxes, valid)
+    assert (res.cost > 0).float().mean() > 0.1 and (~res.safe).any()  # the scene matters
+    pose_r, boxes_r = rotate_scene(pose, boxes, quarter_turns, pivot, shift)
+    res_r = search_footholds(p, pose_r, boxes_r, valid)
+    torch.testing.assert_close(res_r.target, res.target)              # heading frame: unchanged
+    torch.testing.assert_close(res_r.cost, res.cost)
+    assert torch.equal(res_r.safe, res.safe)
+    world = heading_to_world(res.target, pose)
+    angle = torch.tensor(quarter_turns * math.pi / 2, dtype=torch.float64)
+    torch.testing.assert_close(heading_to_world(res_r.target, pose_r),
+                               rotate_2d(world - pivot, angle) + pivot + shift)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_culled_search_equals_the_dense_reference(dtype):
+    generator = torch.Generator().manual_seed(11)
+    p, pose, boxes, valid = random_scene(300, generator, dtype)
+    pose[:60, 2] = torch.tensor([0.0, math.pi / 2, -math.pi / 2, math.pi], dtype=dtype).repeat(15)
+    for kwargs in ({}, {"grid_size": 5, "resolution": 0.05, "foot_radius": 0.0}, {"grid_size": 1},
+                   {"grid_size": 11, "resolution": 0.015, "w_collision": 0.3}):
+        culled = search_footholds(p, pose, boxes, valid, method="culled", **kwargs)
+        dense = search_footholds(p, pose, boxes, valid, method="dense", **kwargs)
+        assert torch.equal(culled.target, dense.target)
+        assert torch.equal(culled.cost, dense.cost)
+        assert torch.equal(culled.safe, dense.safe)
+
+
+def test_per_leg_poses_and_extra_batch_dims():
+    generator = torch.Generator().manual_seed(3)
+    p, pose, boxes, valid = random_scene(12, generator)
+    shared = search_footholds(p, pose, boxes, valid)
+    per_leg = search_footholds(p, pose[:, None].expand(12, 4, 3), boxes, valid)
+    assert torch.equal(shared.target, per_leg.target)
+    grid = search_footholds(p.view(3, 4, 4, 2), pose.view(3, 4, 3), boxes.view(3, 4, -1, 4),
+                            valid.view(3, 4, -1))
+    assert grid.target.shape == (3, 4, 4, 2) and grid.cost.shape == grid.safe.shape == (3, 4, 4)
+    assert torch.equal(grid.target.view(12, 4, 2), shared.target)
+    single = search_footholds(p[5], pose[5], boxes[5], valid[5])
+    assert torch.equal(single.target, shared.target[5])
+
+
+def test_box_collisions_include_the_dilated_boundary():
+    boxes = torch.tensor([[0.0, 0.0, 0.5, 0.5]])
+    points = torch.tensor([[0.75, 0.25], [0.7501, 0.25], [-0.25, -0.25], [0.25, 0.76]])
+    inside = box_collisions(points, boxes, torch.tensor([True]), foot_radius=0.25)
+    assert inside.tolist() == [True, False, True, False]
+
+
+# ------------------------------------------------------------------------------------ map search
+def map_with(cells, value=1.0):
+    grid = torch.zeros(*MAP_SHAPE)
+    for i, j in cells:
+        grid[i, j] = value
+    return grid
+
+
+def far_legs(fl_xy):
+    """Raibert points with FL at ``fl_xy`` and the other legs far from it."""
+    return torch.tensor([fl_xy, (0.275, -0.375), (-0.325, 0.375), (-0.325, -0.375)])
+
+
+def test_map_search_matches_hand_values_and_the_box_search():
+    p = far_legs((0.275, 0.125))                               # the centre of cell (20, 14)
+    grid = map_with([(20, 14)])                                # cell x ∈ [0.25, 0.30], y ∈ [0.10, 0.15]
+    res = search_footholds_on_map(p, grid, threshold=0.5)
+    # The foot square (±0.022) overlaps the cell for |Δx| < 0.047: Δx = -0.06 is the cheapest.
+    torch.testing.assert_close(res.target[0], torch.tensor([0.215, 0.125]))
+    torch.testing.assert_close(res.cost, torch.tensor([0.03, 0.0, 0.0, 0.0]))
+    boxed = search_footholds(p, torch.zeros(3), *boxes_of((0.25, 0.10, 0.30, 0.15)))
+    torch.testing.assert_close(boxed.target, res.target)
+    bare_point = search_footholds_on_map(p, grid, threshold=0.5, foot_radius=0.0)
+    torch.testing.assert_close(bare_point.target[0], torch.tensor([0.235, 0.125]))
+
+
+def test_map_threshold_decides_what_is_an_obstacle():
+    p = far_legs((0.275, 0.125))
+    grid = map_with([(20, 14)], value=0.05)
+    assert search_footholds_on_map(p, grid, threshold=0.1).cost[0] == 0
+    assert search_footholds_on_map(p, grid, threshold=0.01).cost[0] > 0
+
+
+def test_map_search_in_a_frame_moved_relative_to_the_map():
+    grid = map_with([(20, 14)])
+    direct = search_footholds_on_map(far_legs((0.275, 0.125)), grid, threshold=0.5)
+    # The same map point seen from a frame 0.1 m ahead of the map frame.
+    moved = search_footholds_on_map(far_legs((0.175, 0.125)), grid, threshold=0.5,
+                                    frame_pose=torch.tensor([0.1, 0.0, 0.0]))
+    torch.testing.assert_close(moved.target[0] + torch.tensor([0.1, 0.0]), direct.target[0])
+    torch.testing.assert_close(moved.cost, direct.cost)
+
+
+def test_map_collisions_outside_the_window_are_free_and_batched():
+    full = torch.ones(2, *MAP_SHAPE)
+    points = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [0.76, 0.0], [0.74, 0.59]]]).expand(2, 4, 2)
+    hits = map_collisions(points, full, threshold=0.5, foot_radius=0.0)
+    assert hits.tolist() == [[True, False, False, True]] * 2
+    assert map_collisions(points, full, threshold=0.5, foot_radius=0.03)[0, 2]  # reaches in
+
+
+def test_elevation_above_ground_removes_the_map_datum():
+    elevation = torch.full((2, *MAP_SHAPE), -0.31)
+    elevation[:, 3, 4] += 0.05
+    above = elevation_above_ground(elevation)
+    assert above[0, 3, 4] == pytest.approx(0.05, abs=1e-6)
+    assert above.abs().sum() == pytest.approx(0.1, abs=1e-5)
+
+
+# ------------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("grid_size", [8, 0, -1, 2])
+def test_grid_size_must_be_odd_and_positive(grid_size):
+    with pytest.raises(ValueError, match="grid_size"):
+        search_footholds(raibert((0.4, 0, 0)), torch.zeros(3), *NO_BOX, grid_size=grid_size)
+
+
+@pytest.mark.parametrize("resolution", [-0.02, 0.0, float("nan")])
+def test_resolution_must_be_positive(resolution):
+    with pytest.raises(ValueError, match="resolution"):
+        search_footholds(raibert((0.4, 0, 0)), torch.zeros(3), *NO_BOX, resolution=resolution)
+    with pytest.raises(ValueError, match="resolution"):
+        search_footholds_on_map(raibert((0.4, 0, 0)), torch.zeros(*MAP_SHAPE), threshold=0.5,
+                                resolution=resolution)
+
+
+def test_mismatched_shapes_raise_clear_errors():
+    p = raibert((0.4, 0, 0))
+    with pytest.raises(ValueError, match="raibert_xy"):
+        search_footholds(p[:3], torch.zeros(3), *NO_BOX)
+    with pytest.raises(ValueError, match="base_pose"):
+        search_footholds(p, torch.zeros(2), *NO_BOX)
+    with pytest.raises(ValueError, match="base_pose"):
+        search_footholds(p, torch.zeros(2, 3), *NO_BOX)
+    with pytest.raises(ValueError, match="box_valid"):
+        search_footholds(p, torch.zeros(3), torch.zeros(2, 4), torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="box_valid"):
+        search_footholds(p, torch.zeros(3), torch.zeros(2, 4), torch.zeros(2))
+    with pytest.raises(ValueError, match="boxes"):
+        search_footholds(p, torch.zeros(3), torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="boxes batch"):
+        search_footholds(p, torch.zeros(3), torch.zeros(5, 2, 4), torch.zeros(5, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="grid_map"):
+        search_footholds_on_map(p, torch.zeros(24, 30), threshold=0.5)
+    with pytest.raises(ValueError, match="method"):
+        search_footholds(p, torch.zeros(3), *NO_BOX, method="fast")
+    with pytest.raises(ValueError, match="foot_radius"):
+        search_footholds(p, torch.zeros(3), *NO_BOX, foot_radius=-0.01)
+    with pytest.raises(ValueError, match="w_y"):
+        search_footholds(p, torch.zeros(3), *NO_BOX, w_y=-1.0)
