@@ -88,3 +88,34 @@ def test_normalizer_matches_batch_statistics_and_merges_batches():
     y = n(x)
     assert torch.allclose(y.mean(0), torch.zeros(3), atol=1e-5)
     assert torch.allclose(n(x[:, 1:], slice(1, 3)), y[:, 1:])
+
+
+def test_loss_sees_the_normalizer_the_policy_uses():
+    """The PPO ratio is exactly 1 on fresh samples, also after the normalisers moved."""
+    from torchrl.objectives import ClipPPOLoss
+
+    from semloco.rl import observation as ob
+    from semloco.rl.networks import Actor, Critic, NetworkConfig, make_actor, make_critic
+
+    net = NetworkConfig(actor_hidden=(16,), critic_hidden=(16,), estimator_hidden=(8,), map_channels=(2, 2),
+                        map_features=4)
+    actor, critic = Actor(net), Critic(net)
+    policy, value = make_actor(actor), make_critic(critic)
+    loss = ClipPPOLoss(policy, value, clip_epsilon=0.2, entropy_coeff=0.0, critic_coeff=1.0, loss_critic_type="l2")
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    td = TensorDict({ob.OBS_COMMAND: torch.randn(n, 3, generator=g), ob.OBS_BEHAVIOUR: torch.randn(n, 13, generator=g),
+                     ob.OBS_PROPRIO: torch.randn(n, 54, generator=g) * 3 + 1,
+                     ob.OBS_MAPS: torch.rand(n, 2, 30, 24, generator=g),
+                     ob.CRITIC_STATE: torch.randn(n, ob.CRITIC_STATE_DIM, generator=g)}, [n])
+    obs = actor.observation(td[ob.OBS_COMMAND], td[ob.OBS_BEHAVIOUR], td[ob.OBS_PROPRIO], td[ob.OBS_MAPS])
+    actor.normalizer.update(obs[:, :ob.VECTOR_DIM])
+    critic.normalizer.update(critic.vector(td[ob.OBS_COMMAND], td[ob.OBS_BEHAVIOUR], td[ob.OBS_PROPRIO],
+                                           td[ob.CRITIC_STATE]))
+    with torch.no_grad():
+        sample = policy(td.clone())
+    sample["advantage"] = torch.randn(n, 1, generator=g)
+    sample["value_target"] = torch.randn(n, 1, generator=g)
+    out = loss(sample)
+    assert float(out["mean_ratio"]) == pytest.approx(1.0, abs=1e-6)
+    assert float(out["clip_fraction"]) == 0.0

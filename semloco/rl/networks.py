@@ -98,9 +98,10 @@ class EmpiricalNormalizer(nn.Module):
         m, v = x.mean(0), x.var(0, unbiased=False)
         total = self.count + n
         delta = m - self.mean
-        self.mean += delta * n / total
-        self.var = (self.var * self.count + v * n + delta.square() * self.count * n / total) / total
-        self.count = total
+        # In place: TorchRL's loss modules hold references to these buffers.
+        self.var.copy_((self.var * self.count + v * n + delta.square() * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
 
     def forward(self, x: torch.Tensor, part: slice = slice(None)) -> torch.Tensor:
         """Normalise ``x``, whose last dim holds entries ``part`` of the statistics."""

@@ -133,8 +133,10 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
                    desc=f"stage {st.name}", disable=not progress, dynamic_ncols=True)
         good = 0
         last = {}
+        interrupted = False
         while trainer.env_steps < st.max_env_steps and elapsed < 60 * st.max_minutes:
             if max_iterations is not None and total_iters >= max_iterations:
+                interrupted = True
                 break
             t = time.perf_counter()
             m = trainer.iteration()
@@ -156,6 +158,11 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
             if trainer.iterations % cfg.checkpoint_every == 0:
                 _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
         bar.close()
+        if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
+            _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+            trainer.close()
+            log.close()
+            return summary
         summary["stages"][st.name] = {
             "iterations": trainer.iterations, "env_steps": trainer.env_steps, "wall_s": round(elapsed, 1),
             "forward_velocity": last.get("forward_velocity"), "command_vx": last.get("command_vx"),
@@ -169,8 +176,6 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
         steps_before += trainer.env_steps
         trainer.close()
         resume = None
-        if max_iterations is not None and total_iters >= max_iterations:
-            break
     log.close()
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     try:

@@ -1,0 +1,67 @@
+"""The training entry point: a smoke run learns, checkpoints load weights-only, resume is exact."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from semloco.rl.train import build_config, load_checkpoint, train
+
+TINY = ["num_envs=8", "ppo.steps_per_env=4", "ppo.epochs=1", "ppo.minibatches=2", "checkpoint_every=2",
+        "stages.0.max_env_steps=128", "stages.1.max_env_steps=64"]
+
+
+def _params(path):
+    state = load_checkpoint(path)["trainer"]
+    return {**{f"actor.{k}": v for k, v in state["actor"].items()},
+            **{f"critic.{k}": v for k, v in state["critic"].items()}}
+
+
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+    cfg = build_config("smoke", TINY, None, 3)
+    train(cfg, tmp_path / "a", overrides=TINY, progress=False)
+    train(cfg, tmp_path / "b", overrides=TINY, progress=False, max_iterations=3)  # "killed" mid stage 1
+    ckpt = load_checkpoint(tmp_path / "b" / "latest.pt")
+    assert ckpt["total_iterations"] == 3
+    resumed_cfg = build_config(ckpt["preset"], ckpt["overrides"], ckpt["ablation"], ckpt["seed"])
+    train(resumed_cfg, tmp_path / "b", resume=ckpt, overrides=ckpt["overrides"], progress=False)
+    a, b = _params(tmp_path / "a" / "rigid.pt"), _params(tmp_path / "b" / "rigid.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = list(csv.DictReader(open(tmp_path / "b" / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 1, 2]
+
+
+def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
+    cfg = build_config("smoke", TINY, None, 0)
+    train(cfg, tmp_path, overrides=TINY, progress=False, max_iterations=2)
+    ckpt = torch.load(tmp_path / "latest.pt", weights_only=True)  # raises if anything but data is inside
+    assert ckpt["preset"] == "smoke" and "optimizer" in ckpt["trainer"]
+    assert not list(tmp_path.glob("*.tmp"))  # written atomically
+
+
+def test_bad_overrides_are_named():
+    with pytest.raises(ValueError, match="no field 'learnin_rate'"):
+        build_config("smoke", ["ppo.learnin_rate=1"], None, None)
+    with pytest.raises(ValueError, match="ablation"):
+        build_config("smoke", [], "deaf", None)
+
+
+@pytest.mark.slow
+def test_smoke_preset_return_and_forward_velocity_rise(tmp_path):
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, "-m", "semloco.rl.train", "--preset", "smoke", "--out", str(out),
+                    "--no-progress", "--seed", "0"], check=True, capture_output=True, timeout=600)
+    assert (out / "virtual.pt").exists() and (out / "rigid.pt").exists()
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    rows = [r for r in csv.DictReader(open(out / "metrics.csv")) if r["stage"] == "virtual"]
+    assert {"iteration", "env_steps", "episode_return", "reward/velocity_tracking_exp"} <= rows[0].keys()
+    k = max(3, len(rows) // 4)
+    mean = lambda rs, key: sum(float(r[key]) for r in rs) / len(rs)  # noqa: E731
+    assert mean(rows[-k:], "forward_velocity") > mean(rows[:k], "forward_velocity")
+    assert mean(rows[-k:], "reward") > mean(rows[:k], "reward")
