@@ -107,7 +107,8 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     td = TensorDict({ob.OBS_COMMAND: torch.randn(n, 3, generator=g), ob.OBS_BEHAVIOUR: torch.randn(n, 13, generator=g),
                      ob.OBS_PROPRIO: torch.randn(n, 54, generator=g) * 3 + 1,
                      ob.OBS_MAPS: torch.rand(n, 2, 30, 24, generator=g),
-                     ob.CRITIC_STATE: torch.randn(n, ob.CRITIC_STATE_DIM, generator=g)}, [n])
+                     ob.CRITIC_STATE: torch.randn(n, ob.CRITIC_STATE_DIM, generator=g),
+                     ob.CRITIC_MAPS: torch.rand(n, 2, 30, 24, generator=g)}, [n])
     obs = actor.observation(td[ob.OBS_COMMAND], td[ob.OBS_BEHAVIOUR], td[ob.OBS_PROPRIO], td[ob.OBS_MAPS])
     actor.normalizer.update(obs[:, :ob.VECTOR_DIM])
     critic.normalizer.update(critic.vector(td[ob.OBS_COMMAND], td[ob.OBS_BEHAVIOUR], td[ob.OBS_PROPRIO],
