@@ -338,7 +338,7 @@ def test_planner_config_rejects_bad_values():
 def test_transforms_on_the_real_go2_env():
     from semloco.envs import EnvConfig, Go2Env
 
-    base = Go2Env(EnvConfig(num_envs=2, nthread=1, density=15.0, seed=1, obstacle_mode="rigid"))
+    base = Go2Env(EnvConfig(num_envs=2, nthread=1, density=15.0, seed=1))
     env = TransformedEnv(base, Compose(ConstantCommand(), GaitClock(), FootholdPlanner()))
     check_env_specs(env)
     td = env.rollout(5, zero_action)

@@ -142,15 +142,9 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     batch = grid_map.shape[:-2]
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
-    # Chunks keep the temporaries small enough to stay in cache (and out of fresh pages).
-    chunk = max(1, _MAP_CHUNK_POINTS // max(1, pts.shape[1]))
-    hits = [_map_collisions_flat(pts[i:i + chunk], maps[i:i + chunk], threshold, foot_radius)
-            for i in range(0, maps.shape[0], chunk)]
-    hit = hits[0] if len(hits) == 1 else torch.cat(hits, dim=0) if hits else pts[..., 0] > 0
+    hit = _by_chunks(lambda e: _map_collisions_flat(pts[e], maps[e], threshold, foot_radius),
+                     maps.shape[0], pts.shape[1])
     return hit.reshape(*batch, points_xy.shape[-2])
-
-
-_MAP_CHUNK_POINTS = 1 << 16
 
 
 def _map_collisions_flat(pts: torch.Tensor, maps: torch.Tensor, threshold: float,
@@ -364,14 +358,31 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
     if method == "auto":
         tests = raibert.shape[0] * NUM_LEGS * grid_size**2 * flat_boxes.shape[1]
         method = "dense" if tests < _DENSE_BELOW else "culled"
+    num_boxes = flat_boxes.shape[1]
     if method == "dense":
-        world = _offsets_to_world(centre, c, s, table.offsets)                      # [B, 4, C, 2]
-        collision = box_collisions(world.flatten(1, 2), flat_boxes, valid, foot_radius)
-        collision = collision.view(-1, NUM_LEGS, grid_size**2)
+        def collide(e):
+            world = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
+            hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], foot_radius)
+            return hit.view(-1, NUM_LEGS, grid_size**2)
+        per_env = NUM_LEGS * grid_size**2 * num_boxes
     else:
-        collision = _culled_box_collisions(centre, c, s, flat_boxes, valid, foot_radius,
-                                           grid_size, resolution)
-    return _select(raibert, table, collision, batch)
+        def collide(e):
+            return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
+                                          foot_radius, grid_size, resolution)
+        per_env = NUM_LEGS * num_boxes
+    return _select(raibert, table, _by_chunks(collide, raibert.shape[0], per_env), batch)
+
+
+# Work per chunk of envs (elements of the largest temporary): small enough to stay in cache.
+_CHUNK_ELEMENTS = 1 << 16
+
+
+def _by_chunks(fn, num_envs: int, per_env: int) -> torch.Tensor:
+    """``fn(env_slice)`` over chunks of the batch, concatenated along the env axis."""
+    size = max(1, _CHUNK_ELEMENTS // max(1, per_env))
+    if num_envs <= size:
+        return fn(slice(None))
+    return torch.cat([fn(slice(i, i + size)) for i in range(0, num_envs, size)], dim=0)
 
 
 def _culled_box_collisions(centre, c, s, boxes, valid, foot_radius, grid_size, resolution):
@@ -476,9 +487,14 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
         pose = _per_leg_pose("frame_pose", frame_pose.to(dtype), batch)
     table = _table(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, dtype, device)
     centre, c, s = _grid_world(pose, raibert)
-    points = _offsets_to_world(centre, c, s, table.offsets)                       # [B, 4, C, 2]
-    collision = map_collisions(points.flatten(1, 2), grid_map.reshape(-1, *MAP_SHAPE),
-                               threshold, foot_radius).view(-1, NUM_LEGS, grid_size**2)
+    maps = grid_map.reshape(-1, *MAP_SHAPE)
+
+    def collide(e):
+        points = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
+        hit = _map_collisions_flat(points.flatten(1, 2), maps[e], threshold, foot_radius)
+        return hit.view(-1, NUM_LEGS, grid_size**2)
+
+    collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2)
     return _select(raibert, table, collision, batch)
 
 
