@@ -143,7 +143,7 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
     hit = _by_chunks(lambda e: _map_collisions_flat(pts[e], maps[e], threshold, foot_radius),
-                     maps.shape[0], pts.shape[1])
+                     maps.shape[0], pts.shape[1], _MAP_CHUNK)
     return hit.reshape(*batch, points_xy.shape[-2])
 
 
@@ -364,22 +364,27 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
             world = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
             hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], foot_radius)
             return hit.view(-1, NUM_LEGS, grid_size**2)
-        per_env = NUM_LEGS * grid_size**2 * num_boxes
+        per_env, budget = NUM_LEGS * grid_size**2 * num_boxes, _DENSE_CHUNK
     else:
         def collide(e):
             return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
                                           foot_radius, grid_size, resolution)
-        per_env = NUM_LEGS * num_boxes
-    return _select(raibert, table, _by_chunks(collide, raibert.shape[0], per_env), batch)
+        per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
+    collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
+    return _select(raibert, table, collision, batch)
 
 
-# Work per chunk of envs (elements of the largest temporary): small enough to stay in cache.
-_CHUNK_ELEMENTS = 1 << 16
+# Elements of the largest temporary per chunk of envs, measured on a 2-core CPU: the map
+# look-ups run fastest with chunks that stay in cache; the culled search does not gain from
+# chunking; the dense reference is chunked to bound its memory.
+_MAP_CHUNK = 1 << 16
+_CULLED_CHUNK = 1 << 22
+_DENSE_CHUNK = 1 << 21
 
 
-def _by_chunks(fn, num_envs: int, per_env: int) -> torch.Tensor:
+def _by_chunks(fn, num_envs: int, per_env: int, budget: int) -> torch.Tensor:
     """``fn(env_slice)`` over chunks of the batch, concatenated along the env axis."""
-    size = max(1, _CHUNK_ELEMENTS // max(1, per_env))
+    size = max(1, budget // max(1, per_env))
     if num_envs <= size:
         return fn(slice(None))
     return torch.cat([fn(slice(i, i + size)) for i in range(0, num_envs, size)], dim=0)
@@ -494,7 +499,7 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
         hit = _map_collisions_flat(points.flatten(1, 2), maps[e], threshold, foot_radius)
         return hit.view(-1, NUM_LEGS, grid_size**2)
 
-    collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2)
+    collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2, _MAP_CHUNK)
     return _select(raibert, table, collision, batch)
 
 

@@ -32,8 +32,14 @@ from semloco.planning.footholds import (
     search_footholds_on_map,
 )
 from semloco.planning.gait import (
+    BASE_HEIGHT_INDEX,
     BEHAVIOUR_DIM,
+    DUTY_INDEX,
     FOOT_CLOCKS_SLICE,
+    FREQUENCY_INDEX,
+    STANCE_LENGTH_INDEX,
+    STANCE_WIDTH_INDEX,
+    SWING_HEIGHT_INDEX,
     BehaviourParams,
     advance_phase,
     check_behaviour_values,
@@ -125,8 +131,9 @@ class GaitClock(Transform):
         nominal = self.config.behaviour.to_vector(device=device).expand(*batch, BEHAVIOUR_DIM).clone()
         ranges = self.config.ranges
         if ranges is not None:
-            columns = {"base_height": 0, "swing_height": 1, "frequency": 9, "duty": 10,
-                       "stance_width": 11, "stance_length": 12}
+            columns = {"base_height": BASE_HEIGHT_INDEX, "swing_height": SWING_HEIGHT_INDEX,
+                       "frequency": FREQUENCY_INDEX, "duty": DUTY_INDEX,
+                       "stance_width": STANCE_WIDTH_INDEX, "stance_length": STANCE_LENGTH_INDEX}
             for name in _SAMPLED_FIELDS:
                 bounds = getattr(ranges, name)
                 if bounds is None:
