@@ -142,30 +142,29 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     batch = grid_map.shape[:-2]
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
-    hit = _by_chunks(lambda e: _map_collisions_flat(pts[e], maps[e], threshold, foot_radius),
-                     maps.shape[0], pts.shape[1], _MAP_CHUNK)
+
+    def hits(e):
+        cells = (pts[e] - pts.new_tensor([MAP_X_RANGE[0], MAP_Y_RANGE[0]])) / MAP_RESOLUTION
+        return _map_hits(cells[..., 0], cells[..., 1], maps[e], threshold, foot_radius)
+
+    hit = _by_chunks(hits, maps.shape[0], pts.shape[1], _MAP_CHUNK)
     return hit.reshape(*batch, points_xy.shape[-2])
 
 
-def _map_collisions_flat(pts: torch.Tensor, maps: torch.Tensor, threshold: float,
-                         foot_radius: float) -> torch.Tensor:
-    """:func:`map_collisions` for ``pts [B, P, 2]`` and ``maps [B, 30, 24]``."""
+def _map_hits(u: torch.Tensor, v: torch.Tensor, maps: torch.Tensor, threshold: float,
+              foot_radius: float) -> torch.Tensor:
+    """Map look-up for points given in cell units from the map corner, ``u, v [B, P]``
+    (``u = (x - x_min) / 0.05``); ``maps [B, 30, 24]`` → ``[B, P]`` bool."""
     nx, ny = MAP_SHAPE
     stride = ny + 1
     obstacle = (maps > threshold).to(torch.int32)
     table = torch.nn.functional.pad(obstacle.cumsum(1).cumsum(2), (1, 0, 1, 0)).view(maps.shape[0], -1)
-
-    def cell_range(coord, low, n):
-        """First and one-past-last cell index covered by [coord - r, coord + r], clipped."""
-        scaled = (coord - low) / MAP_RESOLUTION
-        reach = foot_radius / MAP_RESOLUTION
-        first = torch.floor(scaled - reach).clamp_(0, n).to(torch.int64)
-        stop = torch.floor(scaled + reach).add_(1).clamp_(0, n).to(torch.int64)
-        return first, stop
-
-    i0, i1 = cell_range(pts[..., 0], MAP_X_RANGE[0], nx)
-    j0, j1 = cell_range(pts[..., 1], MAP_Y_RANGE[0], ny)
-    i0, i1 = i0 * stride, i1 * stride
+    reach = foot_radius / MAP_RESOLUTION
+    # Cells [first, stop) covered by the foot square, clipped to the map (outside is free).
+    i0 = torch.floor(u - reach).clamp_(0, nx).to(torch.int64).mul_(stride)
+    i1 = torch.floor(u + (reach + 1.0)).clamp_(0, nx).to(torch.int64).mul_(stride)
+    j0 = torch.floor(v - reach).clamp_(0, ny).to(torch.int64)
+    j1 = torch.floor(v + (reach + 1.0)).clamp_(0, ny).to(torch.int64)
     count = (table.gather(1, i1 + j1) - table.gather(1, i0 + j1)
              - table.gather(1, i1 + j0) + table.gather(1, i0 + j0))
     return count > 0
@@ -493,10 +492,15 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
     table = _table(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, dtype, device)
     centre, c, s = _grid_world(pose, raibert)
     maps = grid_map.reshape(-1, *MAP_SHAPE)
+    # Candidates straight in cell units from the map corner: u = (x - x_min) / cell.
+    corner = centre.new_tensor([MAP_X_RANGE[0], MAP_Y_RANGE[0]])
+    centre_cells = (centre - corner) / MAP_RESOLUTION                           # [B, 4, 2]
+    offsets_cells = table.offsets / MAP_RESOLUTION                              # [C, 2]
 
     def collide(e):
-        points = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
-        hit = _map_collisions_flat(points.flatten(1, 2), maps[e], threshold, foot_radius)
+        cells = _offsets_to_world(centre_cells[e], c[e], s[e], offsets_cells)    # [b, 4, C, 2]
+        hit = _map_hits(cells[..., 0].flatten(1), cells[..., 1].flatten(1), maps[e], threshold,
+                        foot_radius)
         return hit.view(-1, NUM_LEGS, grid_size**2)
 
     collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2, _MAP_CHUNK)
