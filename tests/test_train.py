@@ -65,3 +65,12 @@ def test_smoke_preset_return_and_forward_velocity_rise(tmp_path):
     mean = lambda rs, key: sum(float(r[key]) for r in rs) / len(rs)  # noqa: E731
     assert mean(rows[-k:], "forward_velocity") > mean(rows[:k], "forward_velocity")
     assert mean(rows[-k:], "reward") > mean(rows[:k], "reward")
+
+
+def test_two_collector_processes(tmp_path):
+    """``--workers 2``: TorchRL's MultiSyncCollector, each process stepping half the envs."""
+    over = TINY + ["workers=2"]
+    summary = train(build_config("smoke", over, None, 0), tmp_path, overrides=over, progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert summary["stages"]["virtual"]["env_steps"] == 128 and len(rows) == 6
+    assert int(rows[0]["env_steps"]) == 8 * 4

@@ -52,6 +52,10 @@ class TrainConfig:
     num_envs: int = 256
     nthread: int = 0
     """MuJoCo rollout threads (0: all cores)."""
+    workers: int = 1
+    """Collector processes (TorchRL ``MultiSyncCollector`` when > 1); they split ``num_envs``."""
+    torch_threads: int = 0
+    """Intra-op threads of torch for the networks (0: torch's default)."""
     task: TaskConfig = TaskConfig()
     ppo: PPOConfig = PPOConfig()
     networks: NetworkConfig = NetworkConfig()

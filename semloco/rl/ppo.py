@@ -17,7 +17,9 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import Collector
+from functools import partial
+
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -129,9 +131,11 @@ class PPOTrainer:
 
     def __init__(self, task: TaskConfig, ppo: PPOConfig = PPOConfig(), networks: NetworkConfig = NetworkConfig(),
                  *, device: str | torch.device = "cpu", actor: Actor | None = None, critic: Critic | None = None,
-                 log_std: torch.Tensor | None = None):
+                 log_std: torch.Tensor | None = None, workers: int = 1):
+        if workers < 1 or task.env.num_envs % workers:
+            raise ValueError(f"workers: {workers} must be >= 1 and divide num_envs = {task.env.num_envs}")
         self.task, self.ppo, self.device = task, ppo, torch.device(device)
-        self.env = make_env(task)
+        self.env = make_env(task if workers == 1 else worker_tasks(task, workers)[0])
         self.num_envs = task.env.num_envs
         self.actor_net = (actor or Actor(networks)).to(self.device)
         self.critic_net = (critic or Critic(networks)).to(self.device)
@@ -147,10 +151,21 @@ class PPOTrainer:
         self.optimizer = torch.optim.Adam(_unique(params), lr=ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
         self.frames_per_batch = self.num_envs * ppo.steps_per_env
-        self.collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
-                                   device="cpu", policy_device=self.device, env_device="cpu",
-                                   storing_device="cpu", auto_register_policy_transforms=False,
-                                   exploration_type=ExplorationType.RANDOM)
+        self.workers = workers
+        if workers > 1:
+            # One env batch per process (TorchRL's MultiSyncCollector); env state stays in the workers.
+            self.env.close()
+            self.env = None
+            self.collector = MultiSyncCollector(
+                [partial(make_env, t) for t in worker_tasks(task, workers)], self.policy,
+                frames_per_batch=self.frames_per_batch, total_frames=-1, policy_device=self.device,
+                env_device="cpu", storing_device="cpu", exploration_type=ExplorationType.RANDOM,
+                auto_register_policy_transforms=False)
+        else:
+            self.collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
+                                       total_frames=-1, policy_device=self.device, env_device="cpu",
+                                       storing_device="cpu", auto_register_policy_transforms=False,
+                                       exploration_type=ExplorationType.RANDOM)
         self._iterator = iter(self.collector)
         self.generator = torch.Generator().manual_seed(task.seed + 17)
         self.episodes = EpisodeTracker(self.num_envs)
@@ -163,6 +178,8 @@ class PPOTrainer:
         return next(p for n, p in self.policy.named_parameters() if "scale" in n or "log" in n)
 
     def curriculum_metrics(self) -> dict[str, float]:
+        if self.env is None:  # the envs live in worker processes
+            return {}
         t = self.env.transform
         out = {}
         for tr in t:
@@ -177,7 +194,9 @@ class PPOTrainer:
     def iteration(self) -> dict[str, float]:
         """Collect one batch and update; returns the iteration's metrics."""
         t0 = time.perf_counter()
-        data = next(self._iterator)  # [N, T]
+        data = next(self._iterator)  # [N, T], or [W, N/W, T] from several workers
+        if data.batch_dims == 3:
+            data = data.reshape(-1, data.shape[-1])
         t_collect = time.perf_counter() - t0
         n, T = data.batch_size
         nxt = data["next"]
@@ -190,6 +209,8 @@ class PPOTrainer:
             self.gae(data)
         update = self._update(data.reshape(-1))
         self._update_normalizers(data)
+        if self.workers > 1:
+            self.collector.update_policy_weights_()
         t_update = time.perf_counter() - t1
         self.iterations += 1
         self.env_steps += n * T
@@ -287,8 +308,13 @@ class PPOTrainer:
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: networks, optimiser, env and transform state,
-        the collector's carried step, RNG states, counters (tensors and plain containers only)."""
-        return {
+        the collector's carried step, RNG states, counters (tensors and plain containers only).
+
+        With several workers the envs live in other processes: their state is not saved and a
+        resumed run restarts them (networks, optimiser and counters continue)."""
+        env_part = {} if self.env is None else {"env": env_state_dict(self.env),
+                                                "carrier": self.collector._carrier.clone().to_dict()}
+        return {**env_part,
             "actor": self.actor_net.state_dict(),
             "critic": self.critic_net.state_dict(),
             "policy": self.policy.state_dict(),
@@ -299,8 +325,6 @@ class PPOTrainer:
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "episodes": self.episodes.state_dict(),
-            "env": env_state_dict(self.env),
-            "carrier": self.collector._carrier.clone().to_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -312,13 +336,26 @@ class PPOTrainer:
         self.iterations, self.env_steps = state["iterations"], state["env_steps"]
         self.generator.set_state(state["generator"])
         self.episodes.load_state_dict(state["episodes"])
-        load_env_state_dict(self.env, state["env"])
-        carrier = TensorDict.from_dict(state["carrier"], batch_size=self.collector._carrier.batch_size)
-        self.collector._carrier.update(carrier)
+        if self.env is not None and "env" in state:
+            load_env_state_dict(self.env, state["env"])
+            carrier = TensorDict.from_dict(state["carrier"], batch_size=self.collector._carrier.batch_size)
+            self.collector._carrier.update(carrier)
         torch.set_rng_state(state["torch_rng"])
 
     def close(self) -> None:
         self.collector.shutdown()
+
+
+def worker_tasks(task: TaskConfig, workers: int) -> list[TaskConfig]:
+    """``task`` split over ``workers`` processes: N/W envs each, their own seeds, the cores shared."""
+    import os
+    from dataclasses import replace
+
+    n = task.env.num_envs // workers
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    return [replace(task, seed=task.seed + 1000 * w,
+                    env=replace(task.env, num_envs=n, seed=task.env.seed + 1000 * w, nthread=threads))
+            for w in range(workers)]
 
 
 def _unique(params):

@@ -111,6 +111,8 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
     """
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     log = MetricsLog(out, resume is not None)
     stages = cfg.active_stages()
@@ -124,7 +126,8 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
         si = stages[pos]
         st = cfg.stages[si]
         task = cfg.stage_task(si)
-        trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic, log_std=log_std)
+        trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic,
+                             log_std=log_std, workers=cfg.workers)
         elapsed = 0.0
         if resume is not None and pos == start_pos:
             trainer.load_state_dict(resume["trainer"])
@@ -214,6 +217,7 @@ def main(argv=None):
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. ppo.learning_rate=3e-4 or stages.0.max_minutes=5")
     p.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint (its config is reused)")
+    p.add_argument("--workers", type=int, default=None, help="collector processes (splits --set num_envs)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     resume = None
@@ -225,9 +229,9 @@ def main(argv=None):
         out = a.out or a.resume.parent
         overrides = resume["overrides"]
     else:
-        cfg = build_config(a.preset, a.overrides, a.ablation, a.seed)
+        overrides = a.overrides + ([f"workers={a.workers}"] if a.workers else [])
+        cfg = build_config(a.preset, overrides, a.ablation, a.seed)
         out = a.out or Path("runs") / a.preset
-        overrides = a.overrides
     summary = train(cfg, out, resume=resume, overrides=overrides, progress=not a.no_progress)
     print_summary(summary)
     print(f"outputs in {out}/ (metrics.csv, tb/, *.pt, learning_curves.png, summary.json)")
