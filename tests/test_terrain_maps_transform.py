@@ -235,6 +235,27 @@ def test_latency_delays_the_frames():
         assert torch.equal(late[t], prompt[max(t - 3, 0)]), t
 
 
+def test_map_pose_key_names_the_pose_each_shown_frame_was_captured_at():
+    cfg = SensorConfig(elevation_noise_std=0.01, update_period=2, latency_steps=1)
+    env = TransformedEnv(ClutterStandIn(num_envs=2), TerrainMaps("sensor", sensor=cfg, map_pose_key="map_pose"))
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    poses, shown = [td[keys.BASE_POSE].clone()], [td["map_pose"].clone()]
+    for _ in range(7):
+        td = env.step(td.update(forward_action(env)))["next"]
+        poses.append(td[keys.BASE_POSE].clone())
+        shown.append(td["map_pose"].clone())
+    # Frames are captured at steps 0, 2, 4, 6 and shown one step late: at step t the policy sees
+    # the frame of the last capture at or before t - 1.
+    for t in range(8):
+        capture = 0 if t == 0 else 2 * ((t - 1) // 2)
+        assert torch.equal(shown[t], poses[capture]), t
+    assert not torch.equal(shown[7], poses[7])
+    truth_env = TransformedEnv(ClutterStandIn(num_envs=2), TerrainMaps(map_pose_key="map_pose"))
+    td = truth_env.rollout(3, lambda td: td.update(forward_action(truth_env)))
+    assert torch.equal(td["next", "map_pose"], td["next", keys.BASE_POSE])
+
+
 def test_partial_reset_restarts_the_reset_envs_pipeline_only():
     cfg = SensorConfig(elevation_noise_std=0.01, update_period=4, segmenter_accuracy=0.9)
     env = TransformedEnv(ClutterStandIn(num_envs=2, episode_length=[6, 100]), TerrainMaps("sensor", sensor=cfg))
@@ -275,10 +296,14 @@ def test_noisy_sensor_hides_flat_objects_in_elevation():
 
 def test_inside_go2env():
     go2 = pytest.importorskip("semloco.envs.go2_env")
-    base = go2.Go2Env(go2.EnvConfig(num_envs=2, density=10.0, nthread=1, obstacle_mode="rigid", seed=0))
+    base = go2.Go2Env(go2.EnvConfig(num_envs=2, density=10.0, nthread=1, seed=0))
     env = TransformedEnv(base, Compose(StepCounter(), TerrainMaps("sensor", sensor=SensorConfig.realistic())))
     check_env_specs(env, seed=0)
     td = env.reset()
     assert torch.equal(td[keys.MAPS_TRUE], truth(td))
     assert (td[keys.MAPS_TRUE][:, 0] > 0).any() and (td[keys.MAPS_TRUE][:, 1] > 0).any()
+    rollout = env.rollout(6, break_when_any_done=False)
+    assert rollout[keys.MAPS].shape == (2, 6, 2, 30, 24) and torch.isfinite(rollout[keys.MAPS]).all()
+    for t in range(6):
+        assert torch.equal(rollout["next", keys.MAPS_TRUE][:, t], truth(rollout["next"][:, t]))
     env.close()

@@ -34,6 +34,10 @@ class TerrainMaps(Transform):
       ``sensor.latency_steps`` steps late, held in between. Both channels of a frame are in the
       heading frame of the pose at which it was captured.
 
+    ``map_pose_key`` (optional) also writes the world pose ``[*B, 3]`` whose heading frame
+    ``keys.MAPS`` is in: the capture pose of the shown frame (the current pose for ground truth),
+    for consumers such as the foothold planner that place a held, delayed map in the world.
+
     ``modality`` zeroes a channel of ``keys.MAPS`` for ablations: ``"elevation"`` (no semantic
     map), ``"semantic"`` (no elevation map) or ``"both"``. ``keys.MAPS_TRUE`` always has both.
 
@@ -57,6 +61,7 @@ class TerrainMaps(Transform):
         modality: str = "both",
         sensor: SensorConfig | None = None,
         class_cost: torch.Tensor | None = None,
+        map_pose_key: str | None = None,
     ):
         if source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
@@ -66,7 +71,9 @@ class TerrainMaps(Transform):
                    keys.OBSTACLE_VALID]
         if source == "sensor":
             in_keys.append(keys.OBSTACLE_LABEL)
-        super().__init__(in_keys=in_keys, out_keys=[keys.MAPS, keys.MAPS_TRUE])
+        out_keys = [keys.MAPS, keys.MAPS_TRUE] + ([map_pose_key] if map_pose_key else [])
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.map_pose_key = map_pose_key
         self.source = source
         self.modality = modality
         self.sensor = SensorConfig() if sensor is None else sensor
@@ -83,6 +90,7 @@ class TerrainMaps(Transform):
         self._generator: torch.Generator | None = None
         self._counter: torch.Tensor | None = None
         self._frames: torch.Tensor | None = None  # [latency + 1, N, 2, X, Y] ring of held frames
+        self._frame_poses: torch.Tensor | None = None  # [latency + 1, N, 3] their capture poses
         self._fusion: SemanticFusion | None = None
         self._segmenter: SimulatedSegmenter | None = None
 
@@ -102,12 +110,16 @@ class TerrainMaps(Transform):
         )
         return layers, torch.stack([layers.height, layers.cost], dim=1)
 
-    def _write(self, td: TensorDictBase, maps: torch.Tensor, maps_true: torch.Tensor) -> TensorDictBase:
-        batch = td.get(keys.BASE_POSE).shape[:-1]
+    def _write(self, td: TensorDictBase, maps: torch.Tensor, maps_true: torch.Tensor,
+               map_pose: torch.Tensor | None = None) -> TensorDictBase:
+        pose = td.get(keys.BASE_POSE)
+        batch = pose.shape[:-1]
         if self.modality != "both":
             maps = maps * self._channel_mask.to(maps)
         td.set(keys.MAPS, maps.reshape(batch + maps.shape[1:]))
         td.set(keys.MAPS_TRUE, maps_true.reshape(batch + maps_true.shape[1:]))
+        if self.map_pose_key:
+            td.set(self.map_pose_key, pose.clone() if map_pose is None else map_pose.reshape(pose.shape))
         return td
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -134,6 +146,7 @@ class TerrainMaps(Transform):
         self._num_envs = n
         self._counter = torch.zeros(n, dtype=torch.long, device=device)
         self._frames = torch.zeros((cfg.latency_steps + 1, n, 2) + self.grid.shape, dtype=dtype, device=device)
+        self._frame_poses = torch.zeros(cfg.latency_steps + 1, n, 3, dtype=dtype, device=device)
         self._fusion = SemanticFusion(
             n, self.class_cost.to(device=device, dtype=dtype), grid_size=cfg.fusion_grid_size,
             resolution=self.grid.resolution, min_probability=cfg.fusion_min_probability,
@@ -177,10 +190,12 @@ class TerrainMaps(Transform):
             semantic = self._fusion.cost_map(pose, ids, self.grid)
         return torch.stack([elevation, semantic], dim=1)
 
-    def _shown(self) -> torch.Tensor:
+    def _shown(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame of step ``t - latency`` and its capture pose."""
         ring = self._frames.shape[0]
         envs = torch.arange(self._num_envs, device=self._counter.device)
-        return self._frames[(self._counter + 1) % ring, envs]  # the frame of step t - latency
+        slot = (self._counter + 1) % ring
+        return self._frames[slot, envs], self._frame_poses[slot, envs]
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         layers, maps_true = self._ground_truth(tensordict_reset)
@@ -198,7 +213,10 @@ class TerrainMaps(Transform):
             self._fusion.reset(ids)
             frame = self._capture(tensordict_reset, layers, ids)
             self._frames[:, ids] = frame.unsqueeze(0).to(self._frames.dtype)
-        return self._write(tensordict_reset, self._shown(), maps_true)
+            pose = tensordict_reset.get(keys.BASE_POSE).reshape(-1, 3).index_select(0, ids)
+            self._frame_poses[:, ids] = pose.unsqueeze(0).to(self._frame_poses.dtype)
+        maps, map_pose = self._shown()
+        return self._write(tensordict_reset, maps, maps_true, map_pose)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         layers, maps_true = self._ground_truth(next_tensordict)
@@ -209,12 +227,19 @@ class TerrainMaps(Transform):
         self._counter += 1
         ring = self._frames.shape[0]
         envs = torch.arange(self._num_envs, device=self._counter.device)
-        held = self._frames[(self._counter - 1) % ring, envs]  # advanced indexing: a copy
+        previous = (self._counter - 1) % ring
+        held = self._frames[previous, envs]  # advanced indexing: copies
+        held_pose = self._frame_poses[previous, envs]
         ids = (self._counter % self.sensor.update_period == 0).nonzero().squeeze(1)
         if ids.numel() > 0:
             held[ids] = self._capture(next_tensordict, layers, ids).to(held.dtype)
-        self._frames[self._counter % ring, envs] = held
-        return self._write(next_tensordict, self._shown(), maps_true)
+            pose = next_tensordict.get(keys.BASE_POSE).reshape(-1, 3).index_select(0, ids)
+            held_pose[ids] = pose.to(held_pose.dtype)
+        now = self._counter % ring
+        self._frames[now, envs] = held
+        self._frame_poses[now, envs] = held_pose
+        maps, map_pose = self._shown()
+        return self._write(next_tensordict, maps, maps_true, map_pose)
 
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -222,4 +247,7 @@ class TerrainMaps(Transform):
         shape = pose_spec.shape[:-1] + (2,) + self.grid.shape
         for key in (keys.MAPS, keys.MAPS_TRUE):
             observation_spec[key] = Unbounded(shape=shape, dtype=pose_spec.dtype, device=pose_spec.device)
+        if self.map_pose_key:
+            observation_spec[self.map_pose_key] = Unbounded(shape=pose_spec.shape, dtype=pose_spec.dtype,
+                                                            device=pose_spec.device)
         return observation_spec
