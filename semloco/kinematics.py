@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -66,6 +67,18 @@ class ReachabilityResult:
     knee_clearance: torch.Tensor
     """``[..., 4]`` smallest slack of the knee-clearance constraints at the solution (m);
     negative when violated."""
+
+
+class _LegParams(NamedTuple):
+    """Per-leg geometry (``[L, 3]`` each: one row per leg, or gathered per target)."""
+
+    hip: torch.Tensor
+    thigh: torch.Tensor
+    knee: torch.Tensor
+    foot: torch.Tensor
+    lower: torch.Tensor
+    upper: torch.Tensor
+    default: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -147,6 +160,10 @@ class Go2Kinematics:
         self.upper = torch.tensor(hi, dtype=dtype)
         """``[12]`` upper joint limits (rad)."""
         self.total_mass = float(sum(inertia.mass for inertia in m.inertias))
+        self._leg_params = _LegParams(
+            self.hip_offset, self.thigh_offset, self.knee_offset, self.foot_offset,
+            self.lower.reshape(robot.NUM_LEGS, 3), self.upper.reshape(robot.NUM_LEGS, 3),
+            robot.default_joint_pos(dtype).reshape(robot.NUM_LEGS, 3))
         self._casadi_solvers = None
 
     # ------------------------------------------------------------------ model checks
@@ -189,13 +206,20 @@ class Go2Kinematics:
         return t.dtype if t.is_floating_point() else torch.get_default_dtype()
 
     # ------------------------------------------------------------------ forward kinematics
-    def _leg_points(self, q: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Thigh joint, knee and foot positions ``[..., 4, 3]`` (base frame) of ``q [..., 4, 3]``."""
+    def _legs(self, index: torch.Tensor | None = None) -> _LegParams:
+        """Leg geometry and ranges, ``[4, 3]`` each, or gathered per row for legs ``index [M]``."""
+        p = self._leg_params
+        return p if index is None else _LegParams(*(t[index] for t in p))
+
+    def _leg_points(self, q: torch.Tensor, p: _LegParams | None = None) -> tuple[torch.Tensor, ...]:
+        """Thigh joint, knee and foot positions ``[..., 4, 3]`` (base frame) of ``q [..., 4, 3]``
+        (or of rows ``q [M, 3]`` with gathered parameters ``p``)."""
+        p = self._leg_params if p is None else p
         a, t, c = q.unbind(-1)
-        hip = self.hip_offset.to(q)
-        thigh_in_hip = self.thigh_offset.to(q).expand(q.shape)
-        knee_in_thigh = self.knee_offset.to(q).expand(q.shape)
-        foot_in_calf = self.foot_offset.to(q).expand(q.shape)
+        hip = p.hip.to(q)
+        thigh_in_hip = p.thigh.to(q).expand(q.shape)
+        knee_in_thigh = p.knee.to(q).expand(q.shape)
+        foot_in_calf = p.foot.to(q).expand(q.shape)
         thigh_joint = hip + _rot_x(a, thigh_in_hip)
         knee = hip + _rot_x(a, thigh_in_hip + _rot_y(t, knee_in_thigh))
         foot = hip + _rot_x(a, thigh_in_hip + _rot_y(t, knee_in_thigh + _rot_y(c, foot_in_calf)))
@@ -226,9 +250,10 @@ class Go2Kinematics:
         legs = q.to(self.dtype).reshape(q.shape[:-1] + (robot.NUM_LEGS, 3))
         return self._leg_jacobians(legs).to(out)
 
-    def _leg_jacobians(self, legs: torch.Tensor) -> torch.Tensor:
-        thigh_joint, knee, foot = self._leg_points(legs)
-        hip = self.hip_offset.to(legs).expand(foot.shape)
+    def _leg_jacobians(self, legs: torch.Tensor, p: _LegParams | None = None) -> torch.Tensor:
+        p = self._leg_params if p is None else p
+        thigh_joint, knee, foot = self._leg_points(legs, p)
+        hip = p.hip.to(legs).expand(foot.shape)
         ex = torch.zeros_like(foot)
         ex[..., 0] = 1.0
         ey = torch.zeros_like(foot)
@@ -323,17 +348,18 @@ class Go2Kinematics:
         return rot[..., 2, :][..., None, :]
 
     # ------------------------------------------------------------------ inverse kinematics
-    def _analytic_leg_ik(self, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _analytic_leg_ik(self, target: torch.Tensor, p: _LegParams | None = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
         """Closed-form leg IK, both abduction branches: ``target [..., 4, 3]`` (base frame) →
         candidates ``[2, ..., 4, 3]`` and a ``[2, ..., 4]`` flag (exact, inside the ranges)."""
-        rel = target - self.hip_offset.to(target)
-        dy = self.thigh_offset[:, 1].to(target)  # signed lateral offset of the thigh joint
-        l1 = -self.knee_offset[:, 2].to(target)
-        fx, l2 = self.foot_offset[:, 0].to(target), -self.foot_offset[:, 2].to(target)
+        p = self._leg_params if p is None else p
+        rel = target - p.hip.to(target)
+        dy = p.thigh[..., 1].to(target)  # signed lateral offset of the thigh joint
+        l1 = -p.knee[..., 2].to(target)
+        fx, l2 = p.foot[..., 0].to(target), -p.foot[..., 2].to(target)
         l2e = torch.sqrt(fx * fx + l2 * l2)
         calf_bend = torch.atan2(fx, l2)  # the foot sits slightly behind the calf axis
-        lower = self.lower.to(target).reshape(robot.NUM_LEGS, 3)
-        upper = self.upper.to(target).reshape(robot.NUM_LEGS, 3)
+        lower, upper = p.lower.to(target), p.upper.to(target)
         ry, rz = rel[..., 1], rel[..., 2]
         plane_sq = ry * ry + rz * rz - dy * dy
         exists = plane_sq >= 0
@@ -357,17 +383,17 @@ class Go2Kinematics:
             oks.append(ok)
         return torch.stack(sols), torch.stack(oks)
 
-    def _dls_refine(self, legs, target, iterations: int, damping: float):
-        lower = self.lower.to(target).reshape(robot.NUM_LEGS, 3)
-        upper = self.upper.to(target).reshape(robot.NUM_LEGS, 3)
+    def _dls_refine(self, legs, target, iterations: int, damping: float, p: _LegParams | None = None):
+        p = self._leg_params if p is None else p
+        lower, upper = p.lower.to(target), p.upper.to(target)
         eye = torch.eye(3, dtype=target.dtype)
         def dls_step(jac, err):
             jjt = jac @ jac.transpose(-1, -2) + (damping**2) * eye
             return (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, err[..., None]))[..., 0]
 
         for _ in range(iterations):
-            err = target - self._leg_points(legs)[2]
-            jac = self._leg_jacobians(legs)
+            err = target - self._leg_points(legs, p)[2]
+            jac = self._leg_jacobians(legs, p)
             step = dls_step(jac, err)
             # joints pinned at a limit and pushed outwards leave the step (active set), so the
             # free joints still move towards the target instead of stalling at the box corner
@@ -375,22 +401,23 @@ class Go2Kinematics:
             step = torch.where(pinned.any(-1, keepdim=True),
                                dls_step(jac * (~pinned)[..., None, :], err), step)
             legs = torch.minimum(torch.maximum(legs + step, lower), upper)
-        residual = (target - self._leg_points(legs)[2]).norm(dim=-1)
+        residual = (target - self._leg_points(legs, p)[2]).norm(dim=-1)
         return legs, residual
 
-    def _closest_approach(self, target, iterations: int):
+    def _closest_approach(self, target, iterations: int, p: _LegParams | None = None):
         """Projected DLS from three seeds (both closed-form branches clamped to the ranges, and
-        the default pose); the nearest approach per leg wins. ``[..., 4, 3]`` → legs, residual."""
-        lower = self.lower.to(target).reshape(robot.NUM_LEGS, 3)
-        upper = self.upper.to(target).reshape(robot.NUM_LEGS, 3)
-        sols, _ = self._analytic_leg_ik(target)
-        default = robot.default_joint_pos(self.dtype).reshape(robot.NUM_LEGS, 3).expand(target.shape)
+        the default pose); the nearest approach per leg wins. ``[..., 4, 3]`` (or rows ``[M, 3]``
+        with gathered ``p``) → legs, residual."""
+        p = self._leg_params if p is None else p
+        lower, upper = p.lower.to(target), p.upper.to(target)
+        sols, _ = self._analytic_leg_ik(target, p)
+        default = p.default.to(target).expand(target.shape)
         seeds = torch.stack([
             torch.where(torch.isfinite(s).all(-1, keepdim=True),
                         torch.minimum(torch.maximum(s, lower), upper), default)
             for s in sols
         ] + [default])
-        legs, residual = self._dls_refine(seeds, target.expand(seeds.shape), iterations, 1e-3)
+        legs, residual = self._dls_refine(seeds, target.expand(seeds.shape), iterations, 1e-3, p)
         best = residual.argmin(0)
         legs = torch.gather(legs, 0, best[None, ..., None].expand((1,) + legs.shape[1:]))[0]
         return legs, torch.gather(residual, 0, best[None])[0]
@@ -488,10 +515,16 @@ class Go2Kinematics:
         if method == "dls":
             legs, exact = self._initial_solution(target, None, up, height, knee_clearance,
                                                  knee_floor_clearance)
-            refined, residual = self._closest_approach(target, iterations)
-            # an exact closed-form branch is kept as is: refinement must not trade it away
-            legs = torch.where(exact[..., None], legs, refined)
-            residual = torch.where(exact, (target - self._leg_points(legs)[2]).norm(dim=-1), residual)
+            residual = (target - self._leg_points(legs)[2]).norm(dim=-1)
+            # an exact closed-form branch is kept as is; only the others need the search
+            rest = ~exact
+            if rest.any():  # the hard targets, gathered as rows with their own leg's geometry
+                leg_index = torch.arange(robot.NUM_LEGS).expand(rest.shape)[rest]
+                refined, refined_residual = self._closest_approach(
+                    target[rest], iterations, self._legs(leg_index))
+                legs, residual = legs.clone(), residual.clone()
+                legs[rest] = refined
+                residual[rest] = refined_residual
         elif method == "casadi":
             legs, residual = self._casadi_solve(target, up, height, knee_clearance,
                                                 knee_floor_clearance)
