@@ -1,6 +1,6 @@
 """Map sampling and the sensor + fusion pipeline beside the env step time, same run.
 
-    python benchmarks/maps.py                       # N = 256, K = 64
+    python benchmarks/maps.py                       # N = 256, K = 64, 1 torch thread
     python benchmarks/maps.py --num-envs 1024 --slots 96 --json maps.json
 
 Rows (ms per call, median of interleaved blocks):
@@ -102,7 +102,9 @@ def main():
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (0: torch's choice); with 2 threads on a busy 2-core machine every "
+                        "parallel kernel can wait for a descheduled thread, so 1 gives steadier numbers")
     p.add_argument("--json", type=str, default=None, help="also write the rows to this file")
     a = p.parse_args()
     if a.threads:
