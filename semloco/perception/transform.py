@@ -116,6 +116,8 @@ class TerrainMaps(Transform):
         batch = pose.shape[:-1]
         if self.modality != "both":
             maps = maps * self._channel_mask.to(maps)
+        elif maps is maps_true:  # two keys, two tensors: editing one must not change the other
+            maps = maps.clone()
         td.set(keys.MAPS, maps.reshape(batch + maps.shape[1:]))
         td.set(keys.MAPS_TRUE, maps_true.reshape(batch + maps_true.shape[1:]))
         if self.map_pose_key:
