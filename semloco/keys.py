@@ -41,3 +41,4 @@ FOOT_TARGET_WORLD = "foot_target_world"  # [N, 4, 2] planned foothold, world (m)
 FOOT_TARGET_SAFE = "foot_target_safe"  # [N, 4] bool, a collision-free candidate existed
 MAPS = "maps"                          # [N, 2, 30, 24] (elevation, semantic) as the policy sees them
 MAPS_TRUE = "maps_true"                # [N, 2, 30, 24] ground truth (privileged critic)
+MAP_POSE = "map_pose"                  # [N, 3] world pose whose heading frame the shown maps are in
