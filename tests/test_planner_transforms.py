@@ -352,7 +352,7 @@ def test_transforms_on_the_real_go2_env():
     assert math.isfinite(td["next", keys.FOOT_TARGET].abs().max().item())
 
 
-def test_planner_reads_maps_captured_at_an_earlier_pose_through_map_pose_key():
+def test_planner_reads_maps_captured_at_an_earlier_pose_from_map_pose():
     env = make_env(num_envs=1, planner=FootholdPlannerConfig(source="semantic_map"))
     td = env.reset()
     target = td[keys.FOOT_TARGET][0, 0]
@@ -360,7 +360,8 @@ def test_planner_reads_maps_captured_at_an_earlier_pose_through_map_pose_key():
     current = torch.zeros(1, 2, *MAP_SHAPE)
     current[0, 1, i, j] = 1.0                              # obstacle cell in the current frame
     td.set(keys.MAPS, current)
-    expected = FootholdPlanner(FootholdPlannerConfig(source="semantic_map")).plan(td)[0]
+    planner = FootholdPlanner(FootholdPlannerConfig(source="semantic_map"))
+    expected = planner.plan(td)[0]                          # no keys.MAP_POSE: current frame
     # The same world obstacle in a map captured 0.05 m behind along the heading (one cell).
     pose = td[keys.BASE_POSE]
     earlier = pose - 0.05 * torch.stack([torch.cos(pose[:, 2]), torch.sin(pose[:, 2]),
@@ -368,9 +369,10 @@ def test_planner_reads_maps_captured_at_an_earlier_pose_through_map_pose_key():
     stale = torch.zeros(1, 2, *MAP_SHAPE)
     stale[0, 1, i + 1, j] = 1.0
     td.set(keys.MAPS, stale)
-    td.set("map_pose", earlier)
-    planner = FootholdPlanner(FootholdPlannerConfig(source="semantic_map", map_pose_key="map_pose"))
+    td.set(keys.MAP_POSE, earlier)
     torch.testing.assert_close(planner.plan(td)[0], expected, atol=1e-5, rtol=0)
+    ignoring = FootholdPlanner(FootholdPlannerConfig(source="semantic_map", map_pose_key=None))
+    assert (ignoring.plan(td)[0] - expected).abs().max() > 1e-3  # the stale frame matters
     assert (expected[0, 0] - td[keys.FOOT_TARGET_WORLD][0, 0]).norm() > 0.03   # the obstacle mattered
 
 

@@ -219,9 +219,10 @@ class FootholdPlannerConfig:
     """Semantic cost above which a cell is an obstacle (every catalogue class costs ≥ 0.2)."""
     elevation_threshold: float = 0.02
     """Height above the ground (map median) above which a cell is an obstacle (m)."""
-    map_pose_key: str | None = None
-    """Key of the world pose ``[N, 3]`` whose heading frame the maps are in, for maps captured
-    at an earlier pose (a held, delayed sensor frame); ``None``: the current ``keys.BASE_POSE``."""
+    map_pose_key: str | None = keys.MAP_POSE
+    """Key of the world pose ``[N, 3]`` whose heading frame the maps are in (maps captured at an
+    earlier pose: a held, delayed sensor frame). When the tensordict lacks it, or with ``None``,
+    the maps are taken to be in the heading frame of the current ``keys.BASE_POSE``."""
     predict_touchdown: bool = True
     """Search at the base pose predicted for each foot's touchdown (command followed for the
     remaining time ``(1 - φ)/f``); ``False``: at the current pose."""
@@ -250,7 +251,7 @@ class FootholdPlanner(Transform):
     Reads ``keys.COMMAND [N, 3]``, ``keys.BEHAVIOUR [N, 13]``, ``keys.FOOT_PHASE``,
     ``keys.FOOT_SWING``, ``keys.SWING_PROGRESS [N, 4]``, ``keys.BASE_POSE [N, 3]`` and either
     ``keys.OBSTACLE_AABB [N, K, 4]`` + ``keys.OBSTACLE_VALID [N, K]`` or ``keys.MAPS
-    [N, 2, 30, 24]``; writes ``keys.FOOT_TARGET [N, 4, 2]`` (current heading frame),
+    [N, 2, 30, 24]`` (with ``keys.MAP_POSE [N, 3]`` when present); writes ``keys.FOOT_TARGET [N, 4, 2]`` (current heading frame),
     ``keys.FOOT_TARGET_WORLD [N, 4, 2]`` and ``keys.FOOT_TARGET_SAFE [N, 4]`` bool.
 
     Obstacles are fixed in the world while the base moves during a swing, so each foot is planned
@@ -270,7 +271,7 @@ class FootholdPlanner(Transform):
 
     def __init__(self, config: FootholdPlannerConfig = FootholdPlannerConfig()):
         obstacle_keys = ([keys.OBSTACLE_AABB, keys.OBSTACLE_VALID] if config.source == "boxes"
-                         else [keys.MAPS] + ([config.map_pose_key] if config.map_pose_key else []))
+                         else [keys.MAPS])
         super().__init__(
             in_keys=[keys.COMMAND, keys.BEHAVIOUR, keys.FOOT_PHASE, keys.FOOT_SWING,
                      keys.SWING_PROGRESS, keys.BASE_POSE, *obstacle_keys],
@@ -308,8 +309,8 @@ class FootholdPlanner(Transform):
             grid_map, threshold = maps[..., 1, :, :], cfg.semantic_threshold
         else:
             grid_map, threshold = elevation_above_ground(maps[..., 0, :, :]), cfg.elevation_threshold
-        map_pose = (base_pose if cfg.map_pose_key is None
-                    else _get(tensordict, cfg.map_pose_key).to(base_pose.dtype))
+        map_pose = None if cfg.map_pose_key is None else tensordict.get(cfg.map_pose_key, None)
+        map_pose = base_pose if map_pose is None else map_pose.to(base_pose.dtype)
         # Touchdown poses in the map's heading frame.
         relative = torch.cat([world_to_heading(touchdown[..., :2], map_pose),
                               touchdown[..., 2:] - map_pose[..., None, 2:]], dim=-1)
