@@ -203,8 +203,8 @@ def _candidate_table(grid_size: int, resolution: float, w_x_forward: float, w_x_
                      w_y: float, w_collision: float, dtype: torch.dtype, device: torch.device
                      ) -> _CandidateTable:
     """Rank every outcome by (J, collision-free first, distance to the Raibert point, outward
-    lateral step first, backward before forward). J is compared after rounding to 9 significant
-    digits, so that costs equal on paper (0.5·0.04 and 1.0·0.02) tie whatever the float type."""
+    lateral step first, backward before forward). J is compared to within 1e-9 of the largest
+    cost, so that costs equal on paper (0.5·0.04 and 1.0·0.02) tie whatever the float type."""
     half = (grid_size - 1) // 2
     steps = range(-half, half + 1)
     cells = [(a, b) for a in steps for b in steps]              # grid order
