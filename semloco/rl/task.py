@@ -71,7 +71,8 @@ def make_env(task: TaskConfig) -> TransformedEnv:
     transforms = [
         VelocityCommand(task.command, generator=gen(1)),
         GaitClock(task.gait, generator=gen(2)),
-        TerrainMaps(source=task.map_source, modality=task.map_modality, sensor=task.sensor),
+        TerrainMaps(source=task.map_source, modality=task.map_modality, sensor=task.sensor,
+                    map_pose_key=keys.MAP_POSE),  # the planner reads held/delayed frames in their own pose
         FootholdPlanner(task.planner),
         PolicyObservation(task.observation, generator=gen(3)),
         PrivilegedObservation(task.observation),
