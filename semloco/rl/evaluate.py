@@ -61,6 +61,7 @@ from semloco.rl.metrics import (OUTCOMES, SUCCESS, FootstepCounter, TrialRecords
                                 support_contact, touched_cost, track_distance)
 from semloco.rl.policies import EvalPolicy, load_policy, unique_names
 from semloco.rl.task import TaskConfig, make_env
+from semloco.rl.transforms import MultiplicativeReward, PrivilegedObservation
 from semloco.robot import POLICY_DT
 
 PAPER_DENSITIES = (10.0, 15.0, 20.0, 25.0)
@@ -181,12 +182,22 @@ class HeadingHold(Transform):
         return observation_spec
 
 
+TRAINING_ONLY_TRANSFORMS = (PrivilegedObservation, MultiplicativeReward)
+"""Transforms of the training chain whose outputs (critic inputs, reward) no policy reads."""
+
+
 def make_eval_env(policy: EvalPolicy, protocol: Protocol, density: float, num_envs: int,
                   nthread: int | None = None, seed: int = 0) -> TransformedEnv:
-    """The policy's transformed env on the protocol's track at ``density``."""
+    """The policy's transformed env on the protocol's track at ``density``: the training chain of
+    :func:`semloco.rl.task.make_env` with :class:`HeadingHold` after the command, without
+    :data:`TRAINING_ONLY_TRANSFORMS` (the env's own reward, zero, stays)."""
     env = make_env(protocol.task(policy.task, density, num_envs, nthread, seed))
+    chain = env.transform
+    for i in reversed(range(len(chain))):
+        if isinstance(chain[i], TRAINING_ONLY_TRANSFORMS):
+            chain.pop(i)
     if protocol.heading_gain > 0:
-        env.transform.insert(1, HeadingHold(protocol.heading_gain, protocol.max_yaw_rate))
+        chain.insert(1, HeadingHold(protocol.heading_gain, protocol.max_yaw_rate))
     return env
 
 
