@@ -1,5 +1,5 @@
 """PPO pieces: GAE against hand-computed 3-step values, terminal vs time-out bootstrapping,
-KL, explained variance, the running normaliser."""
+explained variance, the running normaliser, the loss seeing the policy's normaliser."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from semloco.rl.networks import EmpiricalNormalizer
-from semloco.rl.ppo import PPOConfig, explained_variance, gaussian_kl, make_advantage
+from semloco.rl.ppo import PPOConfig, explained_variance, make_advantage
 
 GAMMA, LMBDA = 0.9, 0.8
 
@@ -61,14 +61,6 @@ def test_timeout_bootstraps_from_the_true_next_state_and_cuts_the_trace():
     d0 = r[0] + GAMMA * Vn[0] - V[0]
     adv, _ = _advantage(_batch(V, Vn, r, [False, False, False], [False, True, False]))
     assert adv == pytest.approx([d0 + GAMMA * LMBDA * d1, d1, d2], rel=1e-6)
-
-
-def test_gaussian_kl_hand_computed():
-    loc0, s0 = torch.zeros(1, 2), torch.ones(1, 2)
-    loc1, s1 = torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 2.0]])
-    expected = 0.5 * 1.0 + (math.log(2.0) + 1.0 / 8.0 - 0.5)
-    assert gaussian_kl(loc0, s0, loc1, s1).item() == pytest.approx(expected, rel=1e-6)
-    assert gaussian_kl(loc1, s1, loc1, s1).item() == pytest.approx(0.0, abs=1e-7)
 
 
 def test_explained_variance():

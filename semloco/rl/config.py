@@ -112,8 +112,9 @@ def preset(name: str) -> TrainConfig:
             ppo=PPOConfig(steps_per_env=16, epochs=3, minibatches=2),
             networks=NetworkConfig(actor_hidden=(128, 64), critic_hidden=(128, 64), estimator_hidden=(64, 32),
                                    map_channels=(4, 8), map_features=16),
-            stages=_stages(0.6, 0.3, 60_000, 20_000, converge=False),
-            task=TaskConfig(command=CommandConfig(initial=((0.3, 0.5), (-0.05, 0.05), (-0.1, 0.1)))),
+            stages=_stages(1.0, 0.25, 150_000, 30_000, converge=False),
+            task=TaskConfig(env=EnvConfig(episode_length_s=5.0),
+                            command=CommandConfig(initial=((0.3, 0.5), (-0.05, 0.05), (-0.1, 0.1)))),
             checkpoint_every=10,
         )
     if name == "cpu":

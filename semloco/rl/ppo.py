@@ -26,7 +26,8 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import Actor, Critic, NetworkConfig, make_actor, make_critic
+from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor,
+                                 make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
 
@@ -78,12 +79,6 @@ def explained_variance(value: torch.Tensor, target: torch.Tensor) -> float:
     """``1 - Var(target - value) / Var(target)`` (1: perfect, 0: no better than the mean)."""
     var = target.var()
     return float(1.0 - (target - value).var() / var) if var > 0 else float("nan")
-
-
-def gaussian_kl(loc_old, scale_old, loc_new, scale_new) -> torch.Tensor:
-    """KL(old ‖ new) of diagonal Gaussians, summed over the action dims → ``[...]``."""
-    return (torch.log(scale_new / scale_old)
-            + (scale_old.square() + (loc_old - loc_new).square()) / (2 * scale_new.square()) - 0.5).sum(-1)
 
 
 class EpisodeTracker:
@@ -167,6 +162,10 @@ class PPOTrainer:
                                        storing_device="cpu", auto_register_policy_transforms=False,
                                        exploration_type=ExplorationType.RANDOM)
         self._iterator = iter(self.collector)
+        self._loss_keys = tuple(dict.fromkeys(
+            list(ACTOR_IN_KEYS) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+                                                          "sample_log_prob", "advantage", "value_target",
+                                                          "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
         self.episodes = EpisodeTracker(self.num_envs)
         self.iterations = 0
@@ -245,7 +244,9 @@ class PPOTrainer:
         mb = size // ppo.minibatches
         sums: dict[str, float] = {}
         count = 0
-        old_loc, old_scale = flat["loc"], flat["scale"]
+        # Only what the loss reads: indexing the whole batch (with its "next" half) would copy
+        # every observation twice per minibatch.
+        flat = flat.select(*self._loss_keys, strict=False)
         for _ in range(ppo.epochs):
             perm = torch.randperm(size, generator=self.generator)
             for k in range(ppo.minibatches):
@@ -256,14 +257,13 @@ class PPOTrainer:
                 estimator = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
                 total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
                     + ppo.estimator_coeff * estimator
+                # Sample estimate of KL(old ‖ current) on this minibatch, before its step.
+                kl = float(losses["kl_approx"].detach())
                 self.optimizer.zero_grad()
                 total.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"],
                                                            ppo.max_grad_norm)
                 self.optimizer.step()
-                with torch.no_grad():
-                    loc, scale = self._dist_params(batch)
-                    kl = float(gaussian_kl(old_loc[idx], old_scale[idx], loc, scale).mean())
                 self._adapt_lr(kl)
                 losses = losses.detach()
                 step = {"loss_objective": float(losses["loss_objective"]), "loss_critic": float(losses["loss_critic"]),
@@ -280,11 +280,6 @@ class PPOTrainer:
                                                            flat["value_target"].reshape(-1))
             out["action_std"] = float(torch.exp(self.log_std_param).mean())
         return out
-
-    def _dist_params(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        dist = self.policy.get_dist(batch)
-        base = getattr(dist, "base_dist", dist)
-        return base.loc, base.scale
 
     def _adapt_lr(self, kl: float) -> None:
         ppo = self.ppo
