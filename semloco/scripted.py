@@ -1,0 +1,386 @@
+"""The scripted "blind-walk" gait: foot trajectories from the gait clock, joints by IK.
+
+No learning and no perception: a reference policy for the benchmark and the analysis scripts,
+open loop (it reads only the clock, the command and, optionally, the planner's footholds).
+Each step, for each foot, the gait clock (:mod:`semloco.planning.gait`: four-beat walk, duty
+0.75) says stance or swing:
+
+* **stance** sweeps the foot backwards in a straight line under the hip, from its Raibert
+  touchdown point ``P_td`` (:func:`semloco.planning.raibert_footholds`) to the mirrored lift-off
+  point ``2·P_nom − P_td``, at the commanded velocity;
+* **swing** carries it forwards from lift-off to ``P_td`` with a cosine horizontal profile and
+  the √sin height profile ``s_feet·√sin(π φ_swing)`` of the swing-clearance reference.
+
+Foot targets are in the base frame of a level base at ``base_height``; the closed-form leg IK of
+:class:`semloco.kinematics.Go2Kinematics` turns them into joint angles. The Go2's PD servo
+(kp 20, kd 0.5) is soft, so three feed-forward terms make the joints go where the IK says:
+
+* ``weight_feedforward``: stance legs add ``Jᵀ f / kp`` so that the servo holds the robot's weight
+  ``f`` (shared by the stance feet) at the IK posture instead of sagging under it;
+* ``dynamics_feedforward``: ``(M q̈_d + kd q̇_d) / kp`` with each leg's joint-space inertia M, so
+  that the servo tracks the trajectory instead of lagging it (plus a small ``phase_lead``);
+* ``sway_gain``: the base shifts towards the support triangle of the three stance feet during
+  each swing (a crawl's body sway), without which the walk tips towards its lifted foot.
+
+The default gait was tuned on :class:`semloco.envs.Go2Env` (random search over these fields, then
+local refinement, scored on speed error, drift, tilt, falls and body contacts at 0.4 m/s; see
+``docs/kinematics.md``). The action is ``(q_target − default) / ACTION_SCALE``.
+
+Everything is batched over envs (no Python loop over them).
+
+Example::
+
+    policy = ScriptedWalk()                      # TorchRL policy: reads step_count [, command]
+    td = policy(env.reset())                     # writes "action" [N, 12]
+    rollout = env.rollout(250, policy)
+
+    # with the gait clock and the planner (the walk lands on the planned footholds):
+    policy = ScriptedWalk(follow_planner=True)
+    env = make_scripted_env(policy.config, EnvConfig(num_envs=8, density=15.0))
+    rollout = env.rollout(250, policy)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pinocchio as pin
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from semloco import keys, robot
+from semloco.geometry import world_to_heading
+from semloco.kinematics import Go2Kinematics
+from semloco.planning import (
+    WALK_DIAGONAL_SEQUENCE,
+    BehaviourParams,
+    foot_phases,
+    nominal_footholds,
+    predict_base_pose,
+    raibert_footholds,
+    swing_height_reference_strict,
+    swing_mask,
+    swing_progress,
+    time_to_touchdown,
+)
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class ScriptedWalkConfig:
+    """Gait of :class:`ScriptedWalk` (m, s, Hz, rad, cycles)."""
+
+    forward_speed: float = 0.4
+    """v_x used when the input has no ``command`` (m/s)."""
+    speed_gain: float = 0.7
+    """The stance feet sweep at ``speed_gain ×`` the commanded velocity (+ ``forward_bias``)."""
+    forward_bias: float = 0.14
+    """Added to the commanded v_x of the sweep (m/s): swing feet brushing the floor push the
+    robot back by about this much whatever the command."""
+    frequency: float = 2.3
+    """Gait frequency f (Hz)."""
+    duty: float = 0.75
+    """Stance fraction d of each foot's cycle."""
+    phase_offsets: tuple[float, float, float] = WALK_DIAGONAL_SEQUENCE
+    """Foot phase offsets (p, o, b) of :func:`semloco.planning.foot_phases`."""
+    base_height: float = 0.30
+    """Base height above the floor that the foot targets assume (m)."""
+    swing_height: float = 0.07
+    """Apex of the swing reference above the stance foot height, ``s_feet`` (m)."""
+    swing_height_gain: float = 1.3
+    """Scale of the commanded apex over ``swing_height``: the servo lifts the foot less."""
+    stance_width: float = 0.365
+    """Lateral distance between left and right nominal footholds (m)."""
+    stance_length: float = 0.485
+    """Longitudinal distance between front and rear nominal footholds (m)."""
+    stance_x_offset: float = -0.035
+    """Forward shift of all nominal footholds from the base origin (m)."""
+    stance_depth: float = 0.007
+    """Stance feet are aimed this far below the floor, preloading the contact (m)."""
+    weight_feedforward: float = 0.7
+    """Fraction of the robot's weight whose joint torques are fed forward through ``Jᵀ f / kp``."""
+    dynamics_feedforward: float = 1.15
+    """Fraction of ``(M·q̈_d + kd·q̇_d) / kp`` added to the targets (M: each leg's joint-space
+    inertia at the default pose; q̇_d, q̈_d by central differences over one policy step)."""
+    sway_gain: tuple[float, float] = (0.1, 0.3)
+    """Fraction (along x, along y) of the way the base moves, each swing, towards the centroid of
+    the three stance feet (0: no sway; 1: onto the centroid, a static crawl)."""
+    sway_lead: float = 0.12
+    """How early (cycles) the sway towards a swing's support triangle peaks, before mid-swing."""
+    phase_lead: float = 0.055
+    """The targets of phase ``t + phase_lead`` are sent at ``t`` (cycles)."""
+    initial_phase: float = 0.0
+    """Gait phase at step 0 when the phase comes from ``step_count``."""
+
+    def __post_init__(self):
+        for name in ("frequency", "base_height", "stance_width", "stance_length"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.duty < 1.0:
+            raise ValueError(f"duty must lie in (0, 1), got {self.duty}")
+        for name in ("swing_height", "swing_height_gain", "stance_depth", "weight_feedforward",
+                     "dynamics_feedforward", "speed_gain"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if len(self.phase_offsets) != 3:
+            raise ValueError(f"phase_offsets must hold 3 values, got {self.phase_offsets!r}")
+        if len(self.sway_gain) != 2:
+            raise ValueError(f"sway_gain must hold 2 values (x, y), got {self.sway_gain!r}")
+
+    def behaviour(self) -> BehaviourParams:
+        """The gait as the :class:`~semloco.planning.BehaviourParams` of the GaitClock, so that
+        the clock and the planner run the same gait as this walk."""
+        return BehaviourParams(base_height=self.base_height, swing_height=self.swing_height,
+                               phase_offsets=self.phase_offsets, frequency=self.frequency,
+                               duty=self.duty, stance_width=self.stance_width,
+                               stance_length=self.stance_length)
+
+
+class ScriptedWalk(TensorDictModuleBase):
+    """The scripted walk as a TorchRL policy on a TensorDict ``[N]``.
+
+    Reads ``gait_phase [N, 1]`` when present (the GaitClock's), else derives the phase from
+    ``step_count [N, 1]``; reads ``command [N, 3]`` when present, else walks straight at
+    ``config.forward_speed``. Writes ``action [N, 12]``.
+
+    With ``follow_planner=True`` it also reads ``foot_target_world [N, 4, 2]``, ``foot_swing
+    [N, 4]``, ``base_pose [N, 3]``, ``command`` and ``behaviour`` and lands each swing on the planner's foothold: the
+    offset of the planned target from the planner's Raibert point (both in the heading frame of
+    the predicted touchdown pose) is added to the swing's end, and kept for the stance that
+    follows. That needs memory per env (the offset each foot stands on), reset where
+    ``step_count`` is 0.
+
+    Args:
+        config: the gait.
+        follow_planner: land on the planner's footholds instead of the Raibert points.
+        kinematics: a :class:`Go2Kinematics` to share (built if omitted).
+    """
+
+    def __init__(self, config: ScriptedWalkConfig = ScriptedWalkConfig(), *,
+                 follow_planner: bool = False, kinematics: Go2Kinematics | None = None):
+        super().__init__()
+        self.config = config
+        self.follow_planner = follow_planner
+        self.kin = kinematics if kinematics is not None else Go2Kinematics()
+        self.in_keys = [keys.STEP_COUNT]
+        if follow_planner:
+            self.in_keys += [keys.FOOT_TARGET_WORLD, keys.FOOT_SWING, keys.BASE_POSE, keys.COMMAND,
+                             keys.BEHAVIOUR]
+        self.out_keys = ["action"]
+        self.register_buffer("default_pos", robot.default_joint_pos(torch.float64), persistent=False)
+        self.register_buffer("leg_inertia", self._leg_inertia(), persistent=False)
+        self._stand_offset: torch.Tensor | None = None   # [N, 4, 2] offset of the current stance
+        self._swing_offset: torch.Tensor | None = None   # [N, 4, 2] offset the swing aims at
+        self._was_swing: torch.Tensor | None = None      # [N, 4]
+
+    def _leg_inertia(self) -> torch.Tensor:
+        """Joint-space inertia of each leg at the default pose, ``[4, 3, 3]`` (kg·m², armature
+        included), from Pinocchio's CRBA."""
+        model, data = self.kin.model, self.kin.data
+        q = pin.neutral(model)
+        q[7:] = robot.DEFAULT_JOINT_POS
+        mass = pin.crba(model, data, q)
+        mass = np.triu(mass) + np.triu(mass, 1).T
+        blocks = [mass[6 + 3 * i: 9 + 3 * i, 6 + 3 * i: 9 + 3 * i] for i in range(robot.NUM_LEGS)]
+        return torch.tensor(np.array(blocks), dtype=torch.float64)
+
+    # ------------------------------------------------------------------ pure parts
+    def nominal_xy(self, dtype=torch.float64) -> torch.Tensor:
+        """Nominal footholds ``[4, 2]`` relative to the base, heading frame (m)."""
+        c = self.config
+        sx = torch.tensor(robot.LEG_SIGN_X, dtype=dtype)
+        sy = torch.tensor(robot.LEG_SIGN_Y, dtype=dtype)
+        return torch.stack([0.5 * c.stance_length * sx + c.stance_x_offset,
+                            0.5 * c.stance_width * sy], dim=-1)
+
+    def sway_offset(self, foot_phase: torch.Tensor) -> torch.Tensor:
+        """Base shift ``[N, 2]`` (heading frame, m) towards the support triangle of the swinging
+        foot: ``−gain/3 · Σ_i w_i P_nom,i`` (the centroid of the other three feet is ``−P_i/3``
+        for a symmetric stance), with ``w_i`` a raised-cosine window of half a cycle centred
+        ``sway_lead`` before the middle of foot i's swing. Four windows a quarter cycle apart sum
+        to one, so the shift glides from one triangle to the next."""
+        c = self.config
+        centre = 0.5 * (1.0 + c.duty) - c.sway_lead
+        dist = torch.remainder(foot_phase - centre + 0.5, 1.0) - 0.5     # circular, [-0.5, 0.5)
+        window = 0.5
+        w = torch.where(dist.abs() < 0.5 * window,
+                        0.5 + 0.5 * torch.cos(2 * torch.pi * dist / window), torch.zeros_like(dist))
+        symmetric = self.nominal_xy(foot_phase.dtype) - torch.tensor(
+            [c.stance_x_offset, 0.0], dtype=foot_phase.dtype)
+        gain = torch.tensor(c.sway_gain, dtype=foot_phase.dtype)
+        return -(gain / 3.0) * (w[..., None] * symmetric).sum(-2)
+
+    def foot_targets(self, gait_phase: torch.Tensor, command: torch.Tensor,
+                     stand_offset: torch.Tensor | None = None,
+                     swing_offset: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Base-frame foot targets ``[N, 4, 3]`` and swing flags ``[N, 4]`` at ``gait_phase [N]``
+        for ``command [N, 3]``; ``stand_offset`` / ``swing_offset [N, 4, 2]`` shift the stance
+        line and the swing's end from the Raibert-based ones (heading frame, m)."""
+        c = self.config
+        dtype = torch.float64
+        t = torch.remainder(gait_phase.to(dtype) + c.phase_lead, 1.0)
+        phi = foot_phases(t, torch.tensor(c.phase_offsets, dtype=dtype))  # [N, 4]
+        swing = swing_mask(phi, c.duty)
+        progress = swing_progress(phi, c.duty)
+        nominal = self.nominal_xy(dtype).expand(phi.shape + (2,))
+        sweep = c.speed_gain * command.to(dtype)
+        sweep[..., 0] += c.forward_bias
+        touchdown = raibert_footholds(nominal, sweep, c.frequency, c.duty)
+        liftoff = 2 * nominal - touchdown
+        zero = torch.zeros_like(touchdown)
+        stand = zero if stand_offset is None else stand_offset.to(dtype)
+        aim = zero if swing_offset is None else swing_offset.to(dtype)
+        stance_s = (phi / c.duty).clamp(0, 1)[..., None]                  # 0 at touchdown → 1
+        swing_s = (0.5 - 0.5 * torch.cos(torch.pi * progress))[..., None]  # 0 at lift-off → 1
+        in_swing = (liftoff + stand) + (touchdown + aim - liftoff - stand) * swing_s
+        in_stance = touchdown + stand + (liftoff - touchdown) * stance_s
+        xy = torch.where(swing[..., None], in_swing, in_stance) - self.sway_offset(phi)[..., None, :]
+        apex = c.swing_height * c.swing_height_gain
+        lift = torch.where(swing, apex * torch.sqrt(swing_height_reference_strict(progress, 1.0)),
+                           torch.full_like(progress, -c.stance_depth))
+        z = robot.FOOT_RADIUS - c.base_height + lift
+        return torch.cat([xy, z[..., None]], dim=-1), swing
+
+    def _posture(self, gait_phase, command, stand_offset, swing_offset):
+        targets, swing = self.foot_targets(gait_phase, command, stand_offset, swing_offset)
+        ik = self.kin.inverse_kinematics(targets, q_init=self.default_pos, iterations=0)
+        return ik.joint_pos.reshape(-1, robot.NUM_LEGS, 3), swing
+
+    def joint_targets(self, gait_phase: torch.Tensor, command: torch.Tensor,
+                      stand_offset: torch.Tensor | None = None,
+                      swing_offset: torch.Tensor | None = None) -> torch.Tensor:
+        """PD joint targets ``[N, 12]`` (rad) at ``gait_phase [N]`` for ``command [N, 3]``."""
+        c = self.config
+        pose = lambda phase: self._posture(phase, command, stand_offset, swing_offset)  # noqa: E731
+        q, swing = pose(gait_phase)
+        q_ff = q
+        if c.dynamics_feedforward > 0:
+            dt = robot.POLICY_DT
+            q_next, _ = pose(gait_phase + c.frequency * dt)
+            q_prev, _ = pose(gait_phase - c.frequency * dt)
+            qd = (q_next - q_prev) / (2 * dt)
+            qdd = (q_next - 2 * q + q_prev) / dt**2
+            torque = (self.leg_inertia.to(q) @ qdd[..., None])[..., 0] + robot.KD * qd
+            q_ff = q_ff + c.dynamics_feedforward * torque / robot.KP
+        if c.weight_feedforward > 0:
+            stance = (~swing).to(q.dtype)
+            share = stance / stance.sum(-1, keepdim=True).clamp_min(1.0)  # weight per stance foot
+            force = torch.zeros(q.shape, dtype=q.dtype)
+            force[..., 2] = -c.weight_feedforward * self.kin.total_mass * GRAVITY * share
+            jac = self.kin.leg_jacobians(q.flatten(-2))                   # [N, 4, 3, 3]
+            q_ff = q_ff + (jac.transpose(-1, -2) @ force[..., None])[..., 0] / robot.KP
+        return torch.minimum(torch.maximum(q_ff.flatten(-2), self.kin.lower), self.kin.upper)
+
+    def phase_from_steps(self, step_count: torch.Tensor) -> torch.Tensor:
+        """Gait phase ``[N]`` after ``step_count [N, 1]`` policy steps."""
+        c = self.config
+        steps = step_count.reshape(-1).to(torch.float64)
+        return torch.remainder(c.initial_phase + c.frequency * robot.POLICY_DT * steps, 1.0)
+
+    # ------------------------------------------------------------------ planner following
+    def planned_offset(self, tensordict: TensorDictBase, gait_phase: torch.Tensor) -> torch.Tensor:
+        """Offset ``[N, 4, 2]`` of the planner's targets from its Raibert points, in the heading
+        frame of each foot's predicted touchdown pose."""
+        from semloco.planning import split_behaviour
+
+        get = lambda k: tensordict.get(k).to(torch.float64)  # noqa: E731
+        base_pose, command = get(keys.BASE_POSE), get(keys.COMMAND)
+        b = split_behaviour(get(keys.BEHAVIOUR))
+        phi = foot_phases(gait_phase.to(torch.float64), b.phase_offsets)
+        touchdown_pose = predict_base_pose(base_pose[:, None, :], command[:, None, :],
+                                           time_to_touchdown(phi, b.frequency))  # [N, 4, 3]
+        target = world_to_heading(get(keys.FOOT_TARGET_WORLD)[:, :, None, :], touchdown_pose)[:, :, 0]
+        raibert = raibert_footholds(nominal_footholds(b.stance_width, b.stance_length), command,
+                                    b.frequency, b.duty)
+        return target - raibert
+
+    def _update_offsets(self, tensordict: TensorDictBase, gait_phase: torch.Tensor,
+                        step_count: torch.Tensor | None) -> None:
+        missing = [k for k in self.in_keys[1:] if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"ScriptedWalk(follow_planner=True) needs {missing}: run it on an env "
+                           f"with the GaitClock and FootholdPlanner transforms (make_scripted_env)")
+        n = gait_phase.shape[0]
+        offset = self.planned_offset(tensordict, gait_phase)
+        t = torch.remainder(gait_phase.to(torch.float64) + self.config.phase_lead, 1.0)
+        swing = swing_mask(foot_phases(t, torch.tensor(self.config.phase_offsets, dtype=torch.float64)),
+                           self.config.duty)
+        fresh = self._stand_offset is None or self._stand_offset.shape[0] != n
+        if fresh:
+            self._stand_offset, self._swing_offset = offset.clone(), offset.clone()
+            self._was_swing = swing.clone()
+            return
+        if step_count is not None:  # envs that were reset start from the current plan
+            new = (step_count.reshape(n) == 0)[:, None, None]
+            self._stand_offset = torch.where(new, offset, self._stand_offset)
+            self._swing_offset = torch.where(new, offset, self._swing_offset)
+        landed = (self._was_swing & ~swing)[..., None]
+        self._stand_offset = torch.where(landed, self._swing_offset, self._stand_offset)
+        # the planner re-plans a foot from its scheduled lift-off, which lags this walk's
+        # (phase_lead); before that its target is still the old foothold
+        planning = swing & tensordict.get(keys.FOOT_SWING).reshape(n, robot.NUM_LEGS)
+        self._swing_offset = torch.where(planning[..., None], offset, self._swing_offset)
+        self._was_swing = swing.clone()
+
+    # ------------------------------------------------------------------ TorchRL
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"ScriptedWalk takes a tensordict of batch [N], got {tuple(tensordict.batch_size)}")
+        n = tensordict.batch_size[0]
+        step_count = tensordict.get(keys.STEP_COUNT) if keys.STEP_COUNT in tensordict.keys() else None
+        if keys.GAIT_PHASE in tensordict.keys():
+            phase = tensordict.get(keys.GAIT_PHASE).reshape(n).to(torch.float64)
+        elif step_count is not None:
+            phase = self.phase_from_steps(step_count)
+        else:
+            raise KeyError(f"ScriptedWalk needs {keys.GAIT_PHASE!r} or {keys.STEP_COUNT!r} in the input")
+        if keys.COMMAND in tensordict.keys():
+            command = tensordict.get(keys.COMMAND).reshape(n, 3).to(torch.float64)
+        else:
+            command = torch.zeros(n, 3, dtype=torch.float64)
+            command[:, 0] = self.config.forward_speed
+        if not torch.isfinite(phase).all() or not torch.isfinite(command).all():
+            raise ValueError("ScriptedWalk: gait phase and command must be finite")
+        stand = aim = None
+        if self.follow_planner:
+            self._update_offsets(tensordict, phase, step_count)
+            stand, aim = self._stand_offset, self._swing_offset
+        q = self.joint_targets(phase, command, stand, aim)
+        action = (q - self.default_pos) / robot.ACTION_SCALE
+        tensordict.set("action", action.to(torch.float32))
+        return tensordict
+
+    def with_config(self, **changes) -> "ScriptedWalk":
+        """A copy with some gait fields changed (the kinematics are shared)."""
+        return ScriptedWalk(replace(self.config, **changes), follow_planner=self.follow_planner,
+                            kinematics=self.kin)
+
+
+def make_scripted_env(config: ScriptedWalkConfig, env_config, command=(0.4, 0.0, 0.0), planner=None):
+    """``Go2Env`` → fixed ``VelocityCommand`` → ``GaitClock`` (running ``config``'s gait) →
+    ``FootholdPlanner``: the env a :class:`ScriptedWalk` (with or without ``follow_planner``)
+    runs on, writing every key of the trajectory log (:mod:`semloco.trajlog`).
+
+    Args:
+        config: the walk's gait (the clock runs :meth:`ScriptedWalkConfig.behaviour`).
+        env_config: a :class:`semloco.envs.EnvConfig`.
+        command: the constant ``(v_x, v_y, ω_z)`` (m/s, rad/s).
+        planner: a :class:`semloco.planning.FootholdPlannerConfig` (default: its defaults).
+    """
+    from torchrl.envs import Compose, TransformedEnv
+
+    from semloco.envs import Go2Env
+    from semloco.planning.transforms import (FootholdPlanner, FootholdPlannerConfig, GaitClock,
+                                             GaitClockConfig)
+    from semloco.rl.commands import CommandConfig, VelocityCommand
+
+    planner = FootholdPlannerConfig() if planner is None else planner
+    transforms = Compose(
+        VelocityCommand(CommandConfig(fixed=tuple(float(v) for v in command))),
+        GaitClock(GaitClockConfig(behaviour=config.behaviour())),
+        FootholdPlanner(planner),
+    )
+    return TransformedEnv(Go2Env(env_config), transforms)
