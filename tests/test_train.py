@@ -12,7 +12,7 @@ import torch
 from semloco.rl.train import build_config, load_checkpoint, train
 
 TINY = ["num_envs=8", "ppo.steps_per_env=4", "ppo.epochs=1", "ppo.minibatches=2", "checkpoint_every=2",
-        "stages.0.max_env_steps=128", "stages.1.max_env_steps=64"]
+        "stages.0.max_env_steps=128", "stages.1.max_env_steps=64", "probe_seconds=1.5"]
 
 
 def _params(path):

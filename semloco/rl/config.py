@@ -64,6 +64,9 @@ class TrainConfig:
     """One of :data:`semloco.rl.task.ABLATIONS`, or None for the full method."""
     checkpoint_every: int = 25
     """Iterations between checkpoints (one is also written at the end of every stage)."""
+    probe_seconds: float = 10.0
+    """At each stage's end, walk fresh envs at a fixed 0.4 m/s command for this long with the mean
+    action and record the speed and falls (0 disables)."""
     device: str = "auto"
     """``"auto"`` (CUDA for the networks when present), ``"cpu"`` or ``"cuda"``."""
 

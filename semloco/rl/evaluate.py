@@ -115,11 +115,13 @@ class Protocol:
             raise ValueError(f"min_air_steps: must be >= 1, got {self.min_air_steps}")
 
     def env_config(self, density: float, num_envs: int, nthread: int | None = None, seed: int = 0) -> EnvConfig:
-        """The track env of one density. K (the obstacle slots) depends on the density only, so
-        a trial's physics does not depend on which other densities or policies are evaluated."""
+        """The track env of one density (density 0: a bare track). K (the obstacle slots) depends
+        on the density only, so a trial's physics does not depend on which other densities or
+        policies are evaluated."""
         return EnvConfig(
             num_envs=num_envs, seed=seed, nthread=(os.cpu_count() or 1) if nthread is None else nthread,
-            episode_length_s=self.time_limit_s, obstacle_mode=self.obstacle_mode, density=float(density),
+            episode_length_s=self.time_limit_s, obstacle_mode=self.obstacle_mode if density > 0 else "none",
+            density=float(density),
             max_density=float(density), obstacle_classes=CLASS_NAMES, layout="track",
             track=TrackConfig(length=self.track_length, width=self.track_width, layout_seed=self.layout_seed),
             init_joint_noise=0.0, domain_randomization=DomainRandomization(),

@@ -106,9 +106,12 @@ def load_policy(spec: str) -> EvalPolicy:
     if spec == "stand":
         return EvalPolicy("stand", StandPolicy(), TaskConfig(), "builtin")
     if spec == "blind-walk":
+        from semloco.planning.transforms import GaitClockConfig
         from semloco.scripted import ScriptedWalk
 
-        return EvalPolicy("blind-walk", ScriptedWalk(), TaskConfig(), "builtin")
+        walk = ScriptedWalk()  # the clock (which the walk reads) and the planner run the walk's gait
+        return EvalPolicy("blind-walk", walk, TaskConfig(gait=GaitClockConfig(behaviour=walk.config.behaviour())),
+                          "builtin")
     name, sep, path = spec.partition("=")
     if not sep:
         name, path = _checkpoint_name(Path(spec)), spec

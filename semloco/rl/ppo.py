@@ -405,7 +405,36 @@ def _set_buffer(module: torch.nn.Module, dotted: str, value: torch.Tensor) -> No
 
 
 @torch.no_grad()
-def deterministic_actions(policy, td: TensorDictBase) -> TensorDictBase:
-    """Mean actions of ``policy`` on ``td`` (evaluation)."""
+def velocity_probe(policy, task: TaskConfig, *, command: float = 0.4, seconds: float = 10.0,
+                   num_envs: int = 64, density: float | None = None, seed: int = 12345) -> dict[str, float]:
+    """Walk ``num_envs`` fresh envs of ``task`` at a fixed forward command with the policy's mean
+    action for ``seconds``; returns the mean forward speed of the envs still up (after a 1 s
+    start-up, m/s) and the fraction that fell. Noise-free observations, the given density."""
+    from dataclasses import replace
+
+    from semloco.rl.commands import CommandConfig, DensityConfig
+    from semloco.rl.transforms import ObservationConfig
+
+    env_cfg = replace(task.env, num_envs=num_envs, seed=seed,
+                      density=task.density.maximum if density is None else density, max_density=None)
+    probe = replace(task, env=env_cfg, command=CommandConfig(fixed=(command, 0.0, 0.0)),
+                    density=DensityConfig(enabled=False), observation=replace(task.observation, noise=False))
+    env = make_env(probe)
+    td = env.reset()
+    alive = torch.ones(num_envs, dtype=torch.bool)
+    speed_sum, count = 0.0, 0
+    steps = int(round(seconds / 0.02))
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        return policy(td)
+        for t in range(steps):
+            td = env.step(policy(td))
+            nxt = td["next"]
+            if t >= 50:
+                v = nxt[ob.LIN_VEL_TARGET][:, 0]
+                speed_sum += float(v[alive].sum())
+                count += int(alive.sum())
+            alive &= ~nxt["terminated"].reshape(-1)
+            td = env.step_mdp(td)
+    env.close()
+    return {"probe_command": command, "probe_forward_velocity": speed_sum / max(count, 1),
+            "probe_fall_rate": float((~alive).float().mean()), "probe_seconds": seconds,
+            "probe_density": env_cfg.density}

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from semloco.rl.config import PRESETS, TrainConfig, apply_overrides, preset
 from semloco.rl.networks import Actor, Critic
-from semloco.rl.ppo import PPOTrainer
+from semloco.rl.ppo import PPOTrainer, velocity_probe
 
 CHECKPOINT_FORMAT = 1
 CSV_FIRST = ("stage", "iteration", "env_steps", "time_s", "episode_return", "episode_length", "fall_rate",
@@ -166,7 +166,10 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
             trainer.close()
             log.close()
             return summary
+        probe = (velocity_probe(trainer.policy, task, num_envs=min(64, cfg.num_envs), seconds=cfg.probe_seconds)
+                 if cfg.probe_seconds > 0 else {})
         summary["stages"][st.name] = {
+            **probe,
             "iterations": trainer.iterations, "env_steps": trainer.env_steps, "wall_s": round(elapsed, 1),
             "forward_velocity": last.get("forward_velocity"), "command_vx": last.get("command_vx"),
             "fall_rate": last.get("fall_rate"), "episode_return": last.get("episode_return"),
@@ -201,11 +204,13 @@ def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_it
 
 def print_summary(summary: dict) -> None:
     print(f"\nsummary ({summary['preset']}, ablation {summary['ablation']}, device {summary['device']}):")
-    print(f"{'stage':>8} {'iters':>6} {'env steps':>11} {'wall s':>8} {'v_x':>6} {'cmd':>6} {'falls':>6} {'return':>8}")
+    print(f"{'stage':>8} {'iters':>6} {'env steps':>11} {'wall s':>8} {'v_x':>6} {'cmd':>6} {'falls':>6} {'return':>8}"
+          f"  | probe at 0.4 m/s: {'v_x':>5} {'falls':>5}")
     for name, s in summary["stages"].items():
         f = lambda v, w, p: f"{v:>{w}.{p}f}" if isinstance(v, (int, float)) else f"{'-':>{w}}"  # noqa: E731
         print(f"{name:>8} {s['iterations']:>6} {s['env_steps']:>11,} {s['wall_s']:>8.0f} {f(s['forward_velocity'], 6, 2)} "
-              f"{f(s['command_vx'], 6, 2)} {f(s['fall_rate'], 6, 2)} {f(s['episode_return'], 8, 2)}")
+              f"{f(s['command_vx'], 6, 2)} {f(s['fall_rate'], 6, 2)} {f(s['episode_return'], 8, 2)}"
+              f"  |                   {f(s.get('probe_forward_velocity'), 5, 2)} {f(s.get('probe_fall_rate'), 5, 2)}")
 
 
 def main(argv=None):
