@@ -384,3 +384,37 @@ def make_scripted_env(config: ScriptedWalkConfig, env_config, command=(0.4, 0.0,
         FootholdPlanner(planner),
     )
     return TransformedEnv(Go2Env(env_config), transforms)
+
+
+def record_scripted_walk(num_envs: int = 16, seconds: float = 8.0, *, density: float = 20.0,
+                         follow_planner: bool = True, command=(0.4, 0.0, 0.0), seed: int = 0,
+                         config: ScriptedWalkConfig = ScriptedWalkConfig(),
+                         kinematics: Go2Kinematics | None = None, nthread: int | None = None):
+    """Walk ``num_envs`` Go2s for ``seconds`` among virtual obstacles at ``density`` and return the
+    log (:class:`semloco.trajlog.Trajectory`, ``[T + 1, N]`` with the reset state first).
+
+    The env is :func:`make_scripted_env` (disk layout, random start yaw); envs that terminate are
+    reset, the log's ``done`` marks where. Metadata: the policy, density, command and seed.
+    """
+    from semloco.envs import EnvConfig
+    from semloco.trajlog import TrajectoryRecorder
+
+    policy = ScriptedWalk(config, follow_planner=follow_planner, kinematics=kinematics)
+    extra = {} if nthread is None else {"nthread": nthread}
+    env = make_scripted_env(config, EnvConfig(num_envs=num_envs, obstacle_mode="virtual",
+                                              density=float(density), seed=seed, **extra),
+                            command=command)
+    recorder = TrajectoryRecorder()
+    td = env.reset()
+    td.set("done", torch.zeros(num_envs, 1, dtype=torch.bool))
+    recorder.append(td)
+    for _ in range(int(round(seconds / robot.POLICY_DT))):
+        td = env.step(policy(td)).get("next")
+        recorder.append(td)
+        done = td.get("done").reshape(-1)
+        if done.any():  # partial reset: the other envs keep walking
+            td.set("_reset", done[:, None].clone())
+            td = env.reset(td)
+    env.close()
+    name = "scripted-walk" + ("+planner" if follow_planner else "")
+    return recorder.to_trajectory(policy=name, density=float(density), command=list(command), seed=seed)
