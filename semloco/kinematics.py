@@ -492,8 +492,11 @@ class Go2Kinematics:
                 knee must also stay ``knee_floor_clearance`` above the floor.
             base_rpy: base roll/pitch/yaw, scalar 0 or ``[..., 3]`` (rad); only roll and pitch
                 matter (they set which way is up for the knee constraints).
-            method: ``"dls"`` (closed form + damped least squares, batched) or ``"casadi"``
-                (IPOPT per target, the exact reference; slow).
+            method: ``"dls"`` (closed form + damped least squares, batched), ``"closed_form"``
+                (closed form only: the targets it misses are not refined, so one out of reach by
+                less than ``tolerance`` counts as unreachable, and their residual is that of the
+                clamped closed form; the fastest, for dense grids) or ``"casadi"`` (IPOPT per
+                target, the exact reference; slow).
             tolerance: largest residual (m) that still counts as reached.
             knee_clearance: least height of the knee above its foot (m).
             knee_floor_clearance: least height of the knee above the floor (m).
@@ -512,13 +515,13 @@ class Go2Kinematics:
             height = height.expand(batch) if height.ndim == 0 else height
             if height.shape != batch:
                 raise ValueError(f"base_height must be a scalar or have shape {tuple(batch)}")
-        if method == "dls":
+        if method in ("dls", "closed_form"):
             legs, exact = self._initial_solution(target, None, up, height, knee_clearance,
                                                  knee_floor_clearance)
             residual = (target - self._leg_points(legs)[2]).norm(dim=-1)
             # an exact closed-form branch is kept as is; only the others need the search
             rest = ~exact
-            if rest.any():  # the hard targets, gathered as rows with their own leg's geometry
+            if rest.any() and method == "dls":  # the hard targets, as rows with their leg's geometry
                 leg_index = torch.arange(robot.NUM_LEGS).expand(rest.shape)[rest]
                 refined, refined_residual = self._closest_approach(
                     target[rest], iterations, self._legs(leg_index))
@@ -529,7 +532,7 @@ class Go2Kinematics:
             legs, residual = self._casadi_solve(target, up, height, knee_clearance,
                                                 knee_floor_clearance)
         else:
-            raise ValueError(f"method must be 'dls' or 'casadi', got {method!r}")
+            raise ValueError(f"method must be 'dls', 'closed_form' or 'casadi', got {method!r}")
         clearance = self._clearance(legs, up, height, knee_clearance, knee_floor_clearance)
         margin = self._margin(legs)
         mask = (residual <= tolerance) & (clearance >= -1e-6) & (margin >= -1e-9)

@@ -182,6 +182,20 @@ def test_casadi_and_dls_agree_on_a_grid(kin):
     assert (exact.residual[both] < 1e-6).all()
 
 
+def test_closed_form_path_agrees_with_dls_off_the_tolerance_band(kin):
+    g = torch.Generator().manual_seed(21)
+    feet0 = kin.foot_positions(robot.default_joint_pos(torch.float64))
+    targets = feet0 + 0.15 * torch.randn(3000, 4, 3, generator=g, dtype=torch.float64)
+    fast = kin.reachable(targets, base_height=0.3, method="closed_form")
+    full = kin.reachable(targets, base_height=0.3)
+    # the closed form misses only targets the refinement brings within the 1 mm tolerance
+    differ = fast.mask != full.mask
+    assert not (fast.mask & ~full.mask).any()
+    assert (full.residual[differ] <= 1e-3).all()
+    assert torch.allclose(fast.joint_solution.reshape(-1, 4, 3)[fast.mask],
+                          full.joint_solution.reshape(-1, 4, 3)[fast.mask])
+
+
 def test_knee_constraints_cut_the_region(kin):
     feet0 = kin.foot_positions(robot.default_joint_pos(torch.float64))
     # a front foot pulled up to the hip's height, 0.3 m ahead, folds the knee below the foot
