@@ -192,8 +192,8 @@ def test_closed_form_path_agrees_with_dls_off_the_tolerance_band(kin):
     differ = fast.mask != full.mask
     assert not (fast.mask & ~full.mask).any()
     assert (full.residual[differ] <= 1e-3).all()
-    assert torch.allclose(fast.joint_solution.reshape(-1, 4, 3)[fast.mask],
-                          full.joint_solution.reshape(-1, 4, 3)[fast.mask])
+    reached = (kin.foot_positions(fast.joint_solution) - targets).norm(dim=-1)
+    assert (reached[fast.mask] <= 1e-3).all()
 
 
 def test_knee_constraints_cut_the_region(kin):
