@@ -65,6 +65,9 @@ def test_smoke_preset_return_and_forward_velocity_rise(tmp_path):
     mean = lambda rs, key: sum(float(r[key]) for r in rs) / len(rs)  # noqa: E731
     assert mean(rows[-k:], "forward_velocity") > mean(rows[:k], "forward_velocity")
     assert mean(rows[-k:], "reward") > mean(rows[:k], "reward")
+    ended = [r for r in rows if r["episode_return"] not in ("", "nan")]
+    j = max(2, len(ended) // 4)
+    assert mean(ended[-j:], "episode_return") > mean(ended[:j], "episode_return")
 
 
 def test_two_collector_processes(tmp_path):

@@ -121,7 +121,16 @@ def preset(name: str) -> TrainConfig:
             checkpoint_every=10,
         )
     if name == "cpu":
-        return TrainConfig(preset="cpu", num_envs=256, stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True))
+        # Measured on 2 cores (benchmarks/train_throughput.py): with the paper's [512, 256, 128] MLPs
+        # and a (8, 16) map encoder the PPO update of 6144 steps takes ~2.2× longer than with these
+        # sizes, and the update, not the simulation, bounds the steps a 20-minute stage gets.
+        return TrainConfig(
+            preset="cpu", num_envs=256, torch_threads=1,
+            ppo=PPOConfig(epochs=4),
+            networks=NetworkConfig(actor_hidden=(256, 128, 64), critic_hidden=(256, 128, 64),
+                                   map_channels=(4, 8), map_features=32),
+            stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True),
+        )
     if name == "paper":
         return TrainConfig(preset="paper", num_envs=4096, stages=_stages(90.0, 210.0, 2_000_000_000, 2_000_000_000, True))
     raise ValueError(f"unknown preset {name!r}; choose smoke, cpu or paper")
