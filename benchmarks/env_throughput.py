@@ -5,28 +5,48 @@
 
 The ratio env ÷ raw is the share of a step spent in physics: 1 − ratio is the cost of reading the
 state back, building the TensorDict, recycling obstacles and the TorchRL step machinery.
-The robot performs an open-loop trot in place, so contacts come and go as in training.
+The robots walk forward at 0.4 m/s with the scripted blind walk (its open-loop joint targets are
+tabulated before timing), so feet strike obstacles and the layouts recycle as in training;
+``--in-place`` trots in place instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import json
 
 import torch
 
 from _common import interleaved, machine, stepping_action
+from semloco import keys
 from semloco.envs import EnvConfig, Go2Env
 
 
-def measure(num_envs: int, mode: str, density: float, nthread: int, rounds: int, steps: int) -> dict:
-    env = Go2Env(EnvConfig(num_envs=num_envs, obstacle_mode=mode, density=density, nthread=nthread, seed=0))
+def walk_table(steps: int, num_envs: int) -> torch.Tensor:
+    """Scripted-walk actions for steps 0..steps-1 (the walk is open loop in the step count)."""
+    from tensordict import TensorDict
+
+    from semloco.scripted import ScriptedWalk
+
+    walk = ScriptedWalk()
+    rows = [walk(TensorDict({keys.STEP_COUNT: torch.full((1, 1), k)}, [1]))["action"][0] for k in range(steps)]
+    return torch.stack(rows).float()[:, None, :].expand(-1, num_envs, -1)
+
+
+def measure(num_envs: int, mode: str, density: float, nthread: int, rounds: int, steps: int,
+            in_place: bool = False) -> dict:
+    env = Go2Env(EnvConfig(num_envs=num_envs, obstacle_mode=mode, density=density, nthread=nthread, seed=0,
+                           init_yaw_range=0.0, init_joint_noise=0.0))
     td = env.reset()
     counter = {"k": 0}
+    total = 10 + 2 * rounds * steps
+    table = None if in_place else walk_table(total + 1, num_envs)
 
     def env_step():
         nonlocal td
-        td["action"] = stepping_action(counter["k"], num_envs)
+        k = counter["k"]
+        td["action"] = stepping_action(k, num_envs) if table is None else table[min(k, total)]
         counter["k"] += 1
         td = env.step_mdp(env.step(td))
 
@@ -52,15 +72,16 @@ def main():
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--json", type=str, default=None, help="also write the rows to this file")
+    p.add_argument("--in-place", action="store_true", help="trot in place instead of walking forward")
     a = p.parse_args()
-    nthread = a.nthread if a.nthread is not None else (torch.get_num_threads() or 1)
+    nthread = a.nthread if a.nthread is not None else (os.cpu_count() or 1)
     print(f"machine: {machine()}; rollout threads {nthread}")
     print(f"{'N':>6} {'mode':>8} {'rho':>5} {'K':>4} {'env steps/s':>12} {'raw steps/s':>12} {'ratio':>6}")
     rows = []
     for n in a.num_envs:
         for mode in a.modes:
             for rho in a.densities:
-                r = measure(n, mode, rho, nthread, a.rounds, a.steps)
+                r = measure(n, mode, rho, nthread, a.rounds, a.steps, a.in_place)
                 rows.append(r)
                 print(f"{n:>6} {mode:>8} {rho:>5.0f} {r['obstacles']:>4} {r['env_steps_per_s']:>12.0f} "
                       f"{r['raw_steps_per_s']:>12.0f} {r['ratio']:>6.2f}", flush=True)

@@ -11,6 +11,7 @@ representation alone. Printed as policy-steps/s and as a ratio to the same model
 from __future__ import annotations
 
 import argparse
+import os
 import copy
 import time
 
@@ -79,7 +80,7 @@ def main():
     p.add_argument("--nthread", type=int, default=None)
     p.add_argument("--steps", type=int, default=20)
     a = p.parse_args()
-    nthread = a.nthread if a.nthread is not None else torch.get_num_threads()
+    nthread = a.nthread if a.nthread is not None else (os.cpu_count() or 1)
     print(f"machine: {machine()}; N = {a.num_envs}, rollout threads {nthread}")
     print(f"{'K':>5} {'static geoms /s':>16} {'mocap bodies /s':>16} {'static/K=0':>11} {'mocap/K=0':>10}")
     base = None
