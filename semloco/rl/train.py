@@ -154,7 +154,8 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
                              "falls": f"{m.get('fall_rate', float('nan')):.2f}"}, refresh=False)
             if st.stop_when_converged:
                 ok = (m["forward_velocity"] >= st.converged_velocity_ratio * m["command_vx"]
-                      and m.get("fall_rate", 1.0) <= st.converged_fall_rate)
+                      and m.get("fall_rate", 1.0) <= st.converged_fall_rate
+                      and (not st.density.enabled or m.get("density_mean", 0.0) >= 0.8 * st.density.maximum))
                 good = good + 1 if ok else 0
                 if good >= 10:
                     break
