@@ -357,6 +357,8 @@ def test_two_evaluations_give_identical_tables_and_batching_does_not_change_a_tr
     b = evaluate(policies, SHORT, num_envs=2, nthread=1, progress=False)
     c = evaluate(policies, SHORT, num_envs=3, nthread=2, progress=False)     # one wave
     assert json.dumps(a.summaries) == json.dumps(b.summaries)
+    walk = a.summaries["blind-walk"]["10"]
+    assert walk["footsteps"] >= 3 * 4 and walk["D"] > 0.1   # 1 s of a 2.3 Hz walk: ~2 steps per foot
     assert format_table(a.summaries, SHORT.densities) == format_table(b.summaries, SHORT.densities)
     for name in a.records:
         for key in a.records[name]:

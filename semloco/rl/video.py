@@ -137,7 +137,7 @@ class OffscreenRenderer:
         sized = copy.deepcopy(model)  # the offscreen buffer size lives in the model's visual options
         sized.vis.global_.offwidth = max(self.width, sized.vis.global_.offwidth)
         sized.vis.global_.offheight = max(self.height, sized.vis.global_.offheight)
-        self._context = mujoco.MjrContext(sized, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self._context = mujoco.MjrContext(sized, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self.scene = mujoco.MjvScene(model, maxgeom=model.ngeom + max_markers)
         self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0       # 8x cheaper in software GL
@@ -146,7 +146,7 @@ class OffscreenRenderer:
         self.option.geomgroup[3] = 1                                # the Go2's geoms are collision geoms
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-        self.camera.distance, self.camera.azimuth, self.camera.elevation = 2.2, -50.0, -30.0
+        self.camera.distance, self.camera.azimuth, self.camera.elevation = 2.4, 35.0, -28.0
         self._perturb = mujoco.MjvPerturb()
         self._data = mujoco.MjData(model)
         self._viewport = mujoco.MjrRect(0, 0, self.width, self.height)
