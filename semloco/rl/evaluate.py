@@ -501,7 +501,14 @@ def plot_results(summaries: dict[str, dict[str, dict]], densities: tuple[float, 
                 vals.append(v if ok else 0.0)
                 lo.append(max(0.0, v - s[f"{metric}_ci"][0]) if ok else 0.0)
                 hi.append(max(0.0, s[f"{metric}_ci"][1] - v) if ok else 0.0)
-            ax.bar(x + (j - (len(names) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2, label=name)
+            pos = x + (j - (len(names) - 1) / 2) * width
+            ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=name)
+            for xp, d in zip(pos, densities):
+                v = summaries[name][density_key(d)][metric]
+                if v is None or not math.isfinite(v):
+                    ax.text(xp, 0, "n/a", ha="center", va="bottom", fontsize=7)
+        if metric != "D":
+            ax.set_ylim(0, 105 if metric == "S" else None)
         ax.set_xticks(x, [density_key(d) for d in densities])
         ax.set_xlabel("obstacles / m²")
         ax.set_ylabel(label)
