@@ -49,6 +49,7 @@ def _observations(checkpoint, n=6):
     return tuple(td[k] for k in ACTOR_IN_KEYS)
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
 def test_exported_files_give_the_checkpoints_actions(checkpoint, exported):
     import onnxruntime
 
