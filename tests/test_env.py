@@ -239,6 +239,15 @@ def test_track_layout_is_a_pure_function_of_seed_density_and_index():
     assert float(out[0]) == a.xy.sum().item() and float(out[1]) == a.height.sum().item()
 
 
+def test_empty_layouts_are_valid():
+    table = class_table()
+    empty = sample_track_layout(0.0, 0, length=10.0, width=2.0, layout_seed=0, start_clearance=0.45, table=table)
+    assert empty.valid.shape == (1, 0)
+    env = make_env(num_envs=2, obstacle_mode="rigid", layout="track", density=0.0, max_obstacles=1)
+    td = env.reset()
+    assert not td[keys.OBSTACLE_VALID].any()
+
+
 def test_stream_slots_keeps_visible_obstacles_in_place():
     xy = torch.tensor([[[0.0, 0.0], [5.0, 0.0], [0.5, 0.0], [0.2, 0.1]]])
     valid = torch.ones(1, 4, dtype=torch.bool)

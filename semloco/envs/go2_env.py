@@ -300,7 +300,7 @@ class Go2Env(EnvBase):
     def _reset_track(self, mask: torch.Tensor, ids: torch.Tensor, start_pose: torch.Tensor) -> None:
         cfg = self.config
         tc = cfg.track
-        cap = int(round(cfg.pool_density * tc.length * tc.width))
+        cap = max(1, int(round(cfg.pool_density * tc.length * tc.width)))  # one empty slot at ρ = 0
         if self._track is None:
             self._track = Obstacles.empty(self.num_envs, cap)
         for i in ids.tolist():  # one layout per env, drawn from its own seeded generator

@@ -100,7 +100,8 @@ def sample_shapes(shape: tuple[int, ...], table: dict[str, torch.Tensor],
     ``height``, ``label`` and ``cost`` of shape ``shape``.
     """
     n = math.prod(shape)
-    cls = torch.multinomial(table["prob"], n, replacement=True, generator=generator).reshape(shape)
+    cls = (torch.multinomial(table["prob"], n, replacement=True, generator=generator) if n
+           else torch.zeros(0, dtype=torch.long)).reshape(shape)
     u = torch.rand(shape + (4,), generator=generator)
 
     def draw(name, ui):
