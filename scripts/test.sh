@@ -2,5 +2,10 @@
 # Install semloco with its test extras (CPU torch, pinned) and run the test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Offscreen rendering for the video test: EGL from Debian when the machine lacks it (best effort;
+# without it that one test skips and says why).
+if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1 && command -v apt-get >/dev/null; then
+  (apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null 2>&1 || true)
+fi
 python -m pip install -q torch==2.13.0 -e ".[dev]"
 python -m pytest -q "$@"
