@@ -45,6 +45,22 @@ def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))  # written atomically
 
 
+def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
+    from semloco.rl.policies import load_policy
+    from semloco.rl.train import main, slim_checkpoint
+
+    cfg = build_config("smoke", TINY, None, 0)
+    train(cfg, tmp_path, overrides=TINY, progress=False, max_iterations=1)
+    slim = slim_checkpoint(tmp_path / "latest.pt", tmp_path / "slim.pt")
+    assert slim.stat().st_size < (tmp_path / "latest.pt").stat().st_size / 3
+    full, small = load_checkpoint(tmp_path / "latest.pt"), load_checkpoint(slim)
+    for k, v in full["trainer"]["actor"].items():
+        assert torch.equal(v, small["trainer"]["actor"][k])
+    assert load_policy(f"tiny={slim}").name == "tiny"
+    with pytest.raises(SystemExit, match="slim"):
+        main(["--resume", str(slim)])
+
+
 def test_bad_overrides_are_named():
     with pytest.raises(ValueError, match="no field 'learnin_rate'"):
         build_config("smoke", ["ppo.learnin_rate=1"], None, None)

@@ -57,7 +57,11 @@ def plot_learning_curves(csv_path: str | Path, png_path: str | Path, title: str 
 
     panel(ax[0, 0], ["episode_return"], "mean episode return")
     panel(ax[0, 1], ["forward_velocity", "command_vx"], "m/s", ["forward velocity", "commanded v_x"])
-    panel(ax[0, 2], ["fall_rate"], "falls per episode")
+    panel(ax[0, 2], ["fall_rate"], "ended episodes that fell")
+    if "density_mean" in c:  # the obstacle-density curriculum on a second axis
+        twin = ax[0, 2].twinx()
+        twin.plot(steps, c["density_mean"], color="tab:gray", lw=1.0, label="density (/m²)")
+        twin.set_ylabel("mean obstacle density (/m²)", color="tab:gray")
     panel(ax[1, 0], ["reward/primary", "reward/velocity_tracking_exp", "reward/foothold_tracking_exp"],
           "per step", ["r_primary", "w·r_vel", "w·r_sem"])
     panel(ax[1, 1], ["reward/penalty", "reward/foot_clearance_relu", "reward/gait_contact_mismatch"],

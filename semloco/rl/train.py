@@ -203,6 +203,19 @@ def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_it
     })
 
 
+def slim_checkpoint(source: str | Path, target: str | Path) -> Path:
+    """Copy a checkpoint keeping only what evaluation and export read (config, stage, networks and
+    the policy's std): a few hundred kB instead of the full training state. It cannot resume."""
+    ck = load_checkpoint(source)
+    keep = ("actor", "critic", "policy", "iterations", "env_steps")
+    ck["trainer"] = {k: ck["trainer"][k] for k in keep}
+    ck["slim"] = True
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(target, ck)
+    return target
+
+
 def print_summary(summary: dict) -> None:
     print(f"\nsummary ({summary['preset']}, ablation {summary['ablation']}, device {summary['device']}):")
     print(f"{'stage':>8} {'iters':>6} {'env steps':>11} {'wall s':>8} {'v_x':>6} {'cmd':>6} {'falls':>6} {'return':>8}"
@@ -225,12 +238,19 @@ def main(argv=None):
     p.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint (its config is reused)")
     p.add_argument("--workers", type=int, default=None, help="collector processes (splits --set num_envs)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--slim", nargs=2, metavar=("CHECKPOINT", "OUT"), default=None,
+                   help="write a weights-only copy of a checkpoint (for evaluation/export) and exit")
     a = p.parse_args(argv)
+    if a.slim:
+        print(slim_checkpoint(*a.slim))
+        return
     resume = None
     if a.resume is not None:
         resume = load_checkpoint(a.resume)
         if resume.get("format") != CHECKPOINT_FORMAT:
             raise SystemExit(f"{a.resume}: not a semloco training checkpoint")
+        if resume.get("slim"):
+            raise SystemExit(f"{a.resume}: a slim (weights-only) checkpoint cannot resume training")
         cfg = build_config(resume["preset"], resume["overrides"], resume["ablation"], resume["seed"])
         out = a.out or a.resume.parent
         overrides = resume["overrides"]
