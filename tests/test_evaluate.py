@@ -279,6 +279,22 @@ def test_heading_hold_alone_hand_computed_and_rotation_invariant():
         HeadingHold(gain=-1.0)
 
 
+def test_lateral_hold_steers_back_to_the_centre_line():
+    pose = torch.tensor([[2.0, 0.3, 0.0], [2.0, -1.0, 0.0], [5.0, 0.3, 0.5]])
+    td = TensorDict({keys.COMMAND: torch.tensor([[0.4, 0.0, 0.0]]).expand(3, 3).clone(), keys.BASE_POSE: pose}, [3])
+    out = HeadingHold(gain=0.0, lateral_gain=0.5, max_lateral=0.2)(td)[keys.COMMAND]
+    # 0.3 m left: −0.15 m/s; 1 m right: clipped to +0.2; yawed 0.5 rad: −0.15·cos 0.5
+    torch.testing.assert_close(out[:, 1], torch.tensor([-0.15, 0.2, -0.15 * math.cos(0.5)]))
+    torch.testing.assert_close(out[:, 0], torch.full((3,), 0.4))
+    # Turning the track and the robot together changes nothing.
+    turn = 0.7
+    c, s = math.cos(turn), math.sin(turn)
+    rotated = torch.stack([c * pose[:, 0] - s * pose[:, 1], s * pose[:, 0] + c * pose[:, 1], pose[:, 2] + turn], -1)
+    td2 = TensorDict({keys.COMMAND: torch.tensor([[0.4, 0.0, 0.0]]).expand(3, 3).clone(), keys.BASE_POSE: rotated}, [3])
+    out2 = HeadingHold(gain=0.0, heading=turn, lateral_gain=0.5, max_lateral=0.2)(td2)[keys.COMMAND]
+    torch.testing.assert_close(out2, out)
+
+
 def test_heading_hold_in_compose_inside_the_env_batched():
     base = Go2Env(EnvConfig(num_envs=3, obstacle_mode="none", nthread=1, seed=4))
     env = TransformedEnv(base, Compose(VelocityCommand(CommandConfig(fixed=(0.4, 0.0, 0.0))), HeadingHold(1.0, 0.3)))
@@ -300,7 +316,7 @@ def test_eval_env_has_the_heading_hold_after_the_command():
     names = [type(t).__name__ for t in env.transform]
     assert names[:3] == ["VelocityCommand", "HeadingHold", "GaitClock"]
     env.close()
-    env = make_eval_env(load_policy("stand"), Protocol(heading_gain=0.0), 10.0, 2, nthread=1)
+    env = make_eval_env(load_policy("stand"), Protocol(heading_gain=0.0, lateral_gain=0.0), 10.0, 2, nthread=1)
     assert "HeadingHold" not in [type(t).__name__ for t in env.transform]
     env.close()
 

@@ -9,7 +9,8 @@ Protocol (:class:`Protocol`; ``docs/evaluation.md`` gives the reasons):
   joint noise, so every policy meets the same scenes and a trial is repeatable on its own;
 * the command: 0.4 m/s forward, no lateral velocity, and a yaw rate that holds the track's
   heading, ``ω_z = clip(0.5 · wrap(0 − yaw), ±0.5 rad/s)`` (:class:`HeadingHold`), as an operator
-  steering a robot down a corridor would; ``heading_gain = 0`` gives the pure (0.4, 0, 0);
+  steering a robot down a corridor would, and a lateral command that holds the centre line,
+  ``v_y = clip(−0.5 · y, ±0.2 m/s)``; ``heading_gain = lateral_gain = 0`` gives the pure (0.4, 0, 0);
 * a trial ends with **success** when the base reaches x = 10 m, or fails: a fall (roll or pitch
   beyond 1 rad, base below 0.12 m), a trunk contact, the base leaving the track (``|y| > 1 m``),
   or the time limit of 50 s (twice the 25 s the command needs);
@@ -91,6 +92,10 @@ class Protocol:
     """Yaw-rate command per radian of heading error (1/s); 0 commands ω_z = 0."""
     max_yaw_rate: float = 0.5
     """Bound of the heading-hold yaw-rate command (rad/s)."""
+    lateral_gain: float = 0.5
+    """Lateral-velocity command per metre off the track's centre line (1/s); 0 commands v_y = 0."""
+    max_lateral_speed: float = 0.2
+    """Bound of the lateral command (m/s)."""
     min_air_steps: int = 2
     """Shortest swing counted as a footstep (policy steps; :mod:`semloco.rl.metrics`)."""
 
@@ -111,6 +116,8 @@ class Protocol:
             raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not 'rigid' or 'virtual'")
         if self.heading_gain < 0 or self.max_yaw_rate < 0:
             raise ValueError("heading_gain and max_yaw_rate must be >= 0")
+        if self.lateral_gain < 0 or self.max_lateral_speed < 0:
+            raise ValueError("lateral_gain and max_lateral_speed must be >= 0")
         if self.min_air_steps < 1:
             raise ValueError(f"min_air_steps: must be >= 1, got {self.min_air_steps}")
 
@@ -144,11 +151,15 @@ def density_key(density: float) -> str:
 
 # ------------------------------------------------------------------------------ heading hold
 class HeadingHold(Transform):
-    """Replaces the yaw-rate command by one that holds a world heading.
+    """Replaces the yaw-rate command by one that holds a world heading, and optionally the
+    lateral command by one that holds the track's centre line.
 
     Reads ``keys.COMMAND [N, 3]`` and ``keys.BASE_POSE [N, 3]``; writes ``keys.COMMAND`` with
-    ``ω_z = clip(gain · wrap(heading − yaw), ±max_rate)`` (rad/s) and ``v_x, v_y`` unchanged.
-    Place it right after the transform that writes the command.
+    ``ω_z = clip(gain · wrap(heading − yaw), ±max_rate)`` (rad/s) and, when ``lateral_gain > 0``,
+    ``v_y = clip(−lateral_gain · d · cos(yaw − heading), ±max_lateral)`` (m/s, heading frame), ``d``
+    the base's signed distance from the line through the origin along ``heading`` (m); ``v_x`` is
+    unchanged (and ``v_y`` too when ``lateral_gain = 0``). Place it right after the transform that
+    writes the command.
 
     Example:
         >>> env = TransformedEnv(base_env, Compose(VelocityCommand(CommandConfig(fixed=(0.4, 0, 0))),
@@ -158,17 +169,26 @@ class HeadingHold(Transform):
         torch.Size([N, 3])
     """
 
-    def __init__(self, gain: float = 0.5, max_rate: float = 0.5, heading: float = 0.0):
-        if gain < 0 or max_rate < 0:
-            raise ValueError(f"gain and max_rate must be >= 0, got {gain} and {max_rate}")
+    def __init__(self, gain: float = 0.5, max_rate: float = 0.5, heading: float = 0.0,
+                 lateral_gain: float = 0.0, max_lateral: float = 0.2):
+        if gain < 0 or max_rate < 0 or lateral_gain < 0 or max_lateral < 0:
+            raise ValueError(f"gain, max_rate, lateral_gain and max_lateral must be >= 0, got "
+                             f"{gain}, {max_rate}, {lateral_gain}, {max_lateral}")
         super().__init__(in_keys=[keys.COMMAND, keys.BASE_POSE], out_keys=[keys.COMMAND])
         self.gain, self.max_rate, self.heading = float(gain), float(max_rate), float(heading)
+        self.lateral_gain, self.max_lateral = float(lateral_gain), float(max_lateral)
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
         command = tensordict.get(keys.COMMAND).clone()
-        yaw = tensordict.get(keys.BASE_POSE)[..., 2]
+        pose = tensordict.get(keys.BASE_POSE)
+        yaw = pose[..., 2]
         rate = self.gain * wrap_angle(self.heading - yaw)
         command[..., 2] = rate.clamp(-self.max_rate, self.max_rate).to(command.dtype)
+        if self.lateral_gain > 0:
+            c, s = math.cos(self.heading), math.sin(self.heading)
+            offset = -s * pose[..., 0] + c * pose[..., 1]  # signed distance left of the centre line
+            v_y = -self.lateral_gain * offset * torch.cos(yaw - self.heading)
+            command[..., 1] = v_y.clamp(-self.max_lateral, self.max_lateral).to(command.dtype)
         return tensordict.set(keys.COMMAND, command)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -198,8 +218,9 @@ def make_eval_env(policy: EvalPolicy, protocol: Protocol, density: float, num_en
     for i in reversed(range(len(chain))):
         if isinstance(chain[i], TRAINING_ONLY_TRANSFORMS):
             chain.pop(i)
-    if protocol.heading_gain > 0:
-        chain.insert(1, HeadingHold(protocol.heading_gain, protocol.max_yaw_rate))
+    if protocol.heading_gain > 0 or protocol.lateral_gain > 0:
+        chain.insert(1, HeadingHold(protocol.heading_gain, protocol.max_yaw_rate,
+                                    lateral_gain=protocol.lateral_gain, max_lateral=protocol.max_lateral_speed))
     return env
 
 
@@ -558,6 +579,8 @@ def main(argv=None) -> Evaluation:
     p.add_argument("--speed", type=float, default=Protocol.forward_speed, help="forward command (m/s)")
     p.add_argument("--heading-gain", type=float, default=Protocol.heading_gain,
                    help="heading-hold gain (1/s); 0 commands no yaw rate")
+    p.add_argument("--lateral-gain", type=float, default=Protocol.lateral_gain,
+                   help="centre-line hold gain (1/s); 0 commands no lateral velocity")
     p.add_argument("--obstacle-mode", choices=("rigid", "virtual"), default="rigid")
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render one trial per policy (FILE_<policy>.mp4 when several policies)")
@@ -571,7 +594,7 @@ def main(argv=None) -> Evaluation:
     try:
         protocol = Protocol(densities=tuple(a.densities), trials=a.trials, forward_speed=a.speed,
                             time_limit_s=a.time_limit, obstacle_mode=a.obstacle_mode, layout_seed=a.seed,
-                            heading_gain=a.heading_gain)
+                            heading_gain=a.heading_gain, lateral_gain=a.lateral_gain)
         policies = [load_policy(s) for s in a.policies]
         unique_names(policies)
     except ValueError as e:
