@@ -228,6 +228,9 @@ class DensityConfig:
     """Episode-mean linear tracking above which an env moves one level up."""
     demote: float = 0.4
     """... below which it moves one level down."""
+    sigma: float = 0.25
+    """σ of the linear tracking measure exp(-‖v - v_cmd‖²/σ) the levels move by ((m/s)²); a smaller
+    σ promotes only envs that keep their commanded speed among the obstacles."""
     enabled: bool = True
 
     def __post_init__(self):
@@ -235,6 +238,8 @@ class DensityConfig:
             raise ValueError(f"density curriculum: need 0 <= start <= maximum, got {self.start}, {self.maximum}")
         if self.levels < 1:
             raise ValueError("density curriculum: levels must be >= 1")
+        if not self.sigma > 0:
+            raise ValueError("density curriculum: sigma must be > 0")
 
 
 class DensityCurriculum:

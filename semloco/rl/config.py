@@ -41,6 +41,10 @@ class StageConfig:
     converged_velocity_ratio: float = 0.875
     """Mean forward velocity ≥ this × the mean commanded v_x."""
     converged_fall_rate: float = 0.05
+    command_ranges: tuple[tuple[float, float], ...] | None = None
+    """Command ranges of this stage (``CommandConfig.ranges``); None keeps the task's."""
+    command_initial: tuple[tuple[float, float], ...] | None = None
+    """Initial curriculum box of this stage (``CommandConfig.initial``); None keeps the task's."""
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,12 @@ class TrainConfig:
                       obstacle_mode=st.obstacle_mode, obstacle_classes=st.obstacle_classes,
                       density=st.density.start if st.density.enabled else st.density.maximum,
                       max_density=st.density.maximum)
-        task = replace(self.task, env=env, density=st.density, seed=self.seed + 7 * index)
+        command = self.task.command
+        if st.command_ranges is not None:
+            command = replace(command, ranges=tuple(map(tuple, st.command_ranges)))
+        if st.command_initial is not None:
+            command = replace(command, initial=tuple(map(tuple, st.command_initial)))
+        task = replace(self.task, env=env, density=st.density, command=command, seed=self.seed + 7 * index)
         return ablate(task, self.ablation) if self.ablation else task
 
     def active_stages(self) -> list[int]:
@@ -178,8 +187,15 @@ def _coerce(current, raw: str, full: str):
         return int(float(raw))
     if isinstance(current, float):
         return float(raw)
-    if isinstance(current, str) or current is None:
-        return None if raw == "None" else raw
+    if current is None or isinstance(current, str):
+        if raw == "None":
+            return None
+        if current is None and raw[:1] in "([{0123456789-.":
+            try:
+                return ast.literal_eval(raw)
+            except (ValueError, SyntaxError):
+                pass
+        return raw
     try:
         return ast.literal_eval(raw)
     except (ValueError, SyntaxError):

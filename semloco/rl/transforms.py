@@ -329,9 +329,9 @@ class DensityCurriculumTransform(Transform):
     density for its next layout is set (``Go2Env.set_density``). Writes nothing into the data.
     """
 
-    def __init__(self, config: DensityConfig, num_envs: int, sigma: float = 0.25):
+    def __init__(self, config: DensityConfig, num_envs: int):
         super().__init__(in_keys=[keys.BASE_LIN_VEL, keys.COMMAND], out_keys=[])
-        self.config, self.sigma = config, sigma
+        self.config, self.sigma = config, config.sigma
         self.curriculum = DensityCurriculum(config, num_envs)
         self.register_buffer("_sum", torch.zeros(num_envs))
         self.register_buffer("_count", torch.zeros(num_envs))
