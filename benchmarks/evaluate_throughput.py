@@ -16,6 +16,7 @@ its robot finishes, fails or times out (50 s).
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import time
 
@@ -90,7 +91,7 @@ def main():
     p.add_argument("--nthread", type=int, default=None, help="rollout threads (default: all cores)")
     p.add_argument("--json", type=str, default=None, help="also write the result to this file")
     a = p.parse_args()
-    nthread = a.nthread if a.nthread is not None else (torch.get_num_threads() or 1)
+    nthread = a.nthread if a.nthread is not None else (os.cpu_count() or 1)
     print(f"machine: {machine()}; rollout threads {nthread}")
     r = measure(a.policy, a.density, a.trials, a.num_envs, nthread, a.time_limit)
     print(f"{r['policy']}: {r['trials']} trials at rho = {r['density']:g} on {r['num_envs']} envs in {r['wall_s']:.1f} s")
