@@ -261,8 +261,7 @@ class Go2Env(EnvBase):
             if v is None:  # virtual foot contacts are recomputed from the geometry
                 continue
             v[mask] = False
-        return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool),
-                             include_done=True)
+        return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool))
 
     def _reset_envs(self, mask: torch.Tensor, ids: torch.Tensor) -> None:
         cfg, g, m = self.config, self._gen, len(ids)
@@ -377,7 +376,7 @@ class Go2Env(EnvBase):
             if self._steps_since_refresh >= cfg.recycle_interval:
                 self._steps_since_refresh = 0
                 self._refresh_obstacles()
-        return self._observe(contacts=contacts, include_done=True)
+        return self._observe(contacts=contacts)
 
     def _maybe_push(self) -> None:
         dr = self.config.domain_randomization
@@ -417,7 +416,9 @@ class Go2Env(EnvBase):
         return {keys.FOOT_OBSTACLE_CONTACT: foot_obstacle, keys.BODY_CONTACT: body}
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, contacts: dict, include_done: bool, done: torch.Tensor | None = None) -> TensorDict:
+    def _observe(self, contacts: dict, done: torch.Tensor | None = None) -> TensorDict:
+        """The output TensorDict. ``done`` given (a reset): those flags and no reward; otherwise
+        the step's terminations, truncations and the env's zero reward."""
         cfg, n, sim = self.config, self.num_envs, self.sim
         qpos = torch.from_numpy(sim.qpos())
         qvel = torch.from_numpy(sim.qvel())
@@ -456,18 +457,17 @@ class Go2Env(EnvBase):
             keys.DENSITY: self.density[:, None].clone(),
             keys.STEP_COUNT: self._step_count[:, None].clone(),
         }
-        if include_done:
-            if done is None:
-                terminated = (rpy[:, 0].abs() > cfg.max_tilt) | (rpy[:, 1].abs() > cfg.max_tilt)
-                terminated |= pos[:, 2] < cfg.min_base_height
-                if cfg.terminate_on_trunk_contact:
-                    terminated |= body_contact[:, 0]
-                truncated = (self._step_count >= cfg.episode_steps) & ~terminated
-            else:
-                terminated = truncated = done
-            out["terminated"] = terminated[:, None]
-            out["truncated"] = truncated[:, None]
-            out["done"] = (terminated | truncated)[:, None]
+        if done is None:
+            terminated = (rpy[:, 0].abs() > cfg.max_tilt) | (rpy[:, 1].abs() > cfg.max_tilt)
+            terminated |= pos[:, 2] < cfg.min_base_height
+            if cfg.terminate_on_trunk_contact:
+                terminated |= body_contact[:, 0]
+            truncated = (self._step_count >= cfg.episode_steps) & ~terminated
+        else:
+            terminated = truncated = done
+        out["terminated"] = terminated[:, None]
+        out["truncated"] = truncated[:, None]
+        out["done"] = (terminated | truncated)[:, None]
         if done is None:  # a step, not a reset: the env's own reward is zero (transforms write it)
             out["reward"] = torch.zeros(n, 1)
         td = TensorDict(out, batch_size=[n])
