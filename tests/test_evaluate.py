@@ -18,7 +18,7 @@ from semloco.envs import EnvConfig, Go2Env
 from semloco.rl import metrics as M
 from semloco.rl.commands import CommandConfig, VelocityCommand
 from semloco.rl.evaluate import (HeadingHold, Protocol, density_key, evaluate, format_table, main, make_eval_env,
-                                 run_trials)
+                                 merge_results, run_trials)
 from semloco.rl.policies import BUILTIN_POLICIES, StandPolicy, load_policy
 
 SHORT = Protocol(densities=(10.0, 25.0), trials=3, time_limit_s=1.0)
@@ -440,3 +440,32 @@ def test_cli_rejects_bad_arguments(tmp_path):
         main(["--policy", "stand", "--trials", "0", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         main(["--policy", "stand", "--policy", "stand", "--out", str(tmp_path)])
+
+
+def test_merged_evaluations_equal_one_joint_evaluation(tmp_path, capsys):
+    common = ["--densities", "10", "--trials", "2", "--time-limit", "0.4", "--num-envs", "2", "--nthread", "1",
+              "--no-progress"]
+    main(["--policy", "stand", "--out", str(tmp_path / "a")] + common)
+    main(["--policy", "blind-walk", "--out", str(tmp_path / "b")] + common)
+    main(["--policy", "stand", "--policy", "blind-walk", "--out", str(tmp_path / "joint")] + common)
+    capsys.readouterr()
+    main(["--merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "merged")])
+    assert "blind-walk" in capsys.readouterr().out
+    merged, joint = tmp_path / "merged", tmp_path / "joint"
+    for name in ("results.json", "protocol.json", "results.csv", "trials.csv"):
+        assert (merged / name).read_text() == (joint / name).read_text(), name
+    assert (merged / "results.png").stat().st_size > 0
+
+
+def test_merge_refuses_other_protocols_and_repeated_policies(tmp_path):
+    common = ["--trials", "1", "--time-limit", "0.2", "--num-envs", "1", "--nthread", "1", "--no-progress"]
+    main(["--policy", "stand", "--densities", "10", "--out", str(tmp_path / "a")] + common)
+    main(["--policy", "blind-walk", "--densities", "25", "--out", str(tmp_path / "b")] + common)
+    with pytest.raises(ValueError, match="densities"):
+        merge_results([tmp_path / "a", tmp_path / "b"], tmp_path / "m")
+    with pytest.raises(ValueError, match="more than one folder"):
+        merge_results([tmp_path / "a", tmp_path / "a"], tmp_path / "m")
+    with pytest.raises(ValueError, match="no results.json"):
+        merge_results([tmp_path / "a", tmp_path], tmp_path / "m")
+    with pytest.raises(SystemExit):
+        main(["--merge", str(tmp_path / "a"), "--policy", "stand", "--out", str(tmp_path / "m")])

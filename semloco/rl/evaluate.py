@@ -26,6 +26,7 @@ Examples::
     python -m semloco.rl.evaluate --policy stand --policy blind-walk --densities 10 25 --trials 20 --out runs/eval
     python -m semloco.rl.evaluate --checkpoint runs/cpu/rigid.pt --trials 500 --out runs/eval_cpu
     python -m semloco.rl.evaluate --policy ours=runs/cpu/rigid.pt --video runs/ours.mp4 --out runs/eval
+    python -m semloco.rl.evaluate --merge runs/eval_a runs/eval_b --out runs/eval_ab   # one table
 
 Writes into ``--out``: ``results.json`` (``{policy: {"10": {"D": m, "S": %, "C": %, ...}}}``),
 ``results.csv``, ``results.png``, ``trials.csv`` (one row per trial), ``protocol.json``, and with
@@ -463,22 +464,7 @@ def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
                                            "results.png")}
     paths["results.json"].write_text(json.dumps(_json_ready(result.summaries), indent=1))
     paths["protocol.json"].write_text(json.dumps(_json_ready(asdict(result.protocol)), indent=1))
-    with open(paths["results.csv"], "w", newline="") as f:
-        w = csv.writer(f)
-        header = ["policy", "density"]
-        for c in CSV_COLUMNS:
-            header += [c, f"{c}_low", f"{c}_high"]
-        header += ["trials", "footsteps", "colliding_footsteps", "mean_duration_s"]
-        header += [f"outcome_{o}" for o in OUTCOMES]
-        w.writerow(header)
-        for name, per_density in result.summaries.items():
-            for key, s in per_density.items():
-                row = [name, key]
-                for c in CSV_COLUMNS:
-                    row += [_csv(s[c]), _csv(s[f"{c}_ci"][0]), _csv(s[f"{c}_ci"][1])]
-                row += [s["trials"], s["footsteps"], s["colliding_footsteps"], _csv(s["mean_duration_s"])]
-                row += [_csv(s["outcomes"][o]) for o in OUTCOMES]
-                w.writerow(row)
+    _write_summary_csv(result.summaries, paths["results.csv"])
     with open(paths["trials.csv"], "w", newline="") as f:
         w = csv.writer(f)
         fields_ = list(TrialRecords.empty(0).as_dict())
@@ -492,6 +478,66 @@ def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
                     w.writerow([name, key] + [_csv(v) for v in vals])
     plot_results(result.summaries, result.protocol.densities, paths["results.png"])
     return paths
+
+
+def _write_summary_csv(summaries: dict[str, dict[str, dict]], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        header = ["policy", "density"]
+        for c in CSV_COLUMNS:
+            header += [c, f"{c}_low", f"{c}_high"]
+        header += ["trials", "footsteps", "colliding_footsteps", "mean_duration_s"]
+        header += [f"outcome_{o}" for o in OUTCOMES]
+        w.writerow(header)
+        for name, per_density in summaries.items():
+            for key, s in per_density.items():
+                row = [name, key]
+                for c in CSV_COLUMNS:
+                    row += [_csv(s[c]), _csv(s[f"{c}_ci"][0]), _csv(s[f"{c}_ci"][1])]
+                row += [s["trials"], s["footsteps"], s["colliding_footsteps"], _csv(s["mean_duration_s"])]
+                row += [_csv(s["outcomes"][o]) for o in OUTCOMES]
+                w.writerow(row)
+
+
+def merge_results(dirs: list[Path], out: Path) -> dict[str, dict[str, dict]]:
+    """Combine the outputs of several evaluations run under the same protocol into ``out``.
+
+    Each of ``dirs`` holds what :func:`write_results` wrote. Trials are deterministic per
+    (policy, layout), so policies evaluated in separate runs compare as if run together. Raises
+    ``ValueError`` when the protocols differ (naming the fields) or a policy name repeats.
+    Writes ``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json``, ``results.png``.
+    """
+    dirs = [Path(d) for d in dirs]
+    if len(dirs) < 2:
+        raise ValueError("merge: give at least two evaluation folders")
+    protocol, summaries, trial_rows, trial_header = None, {}, [], None
+    for d in dirs:
+        for name in ("results.json", "protocol.json", "trials.csv"):
+            if not (d / name).is_file():
+                raise ValueError(f"merge: {d} has no {name} (not an evaluation folder?)")
+        this = json.loads((d / "protocol.json").read_text())
+        if protocol is None:
+            protocol = this
+        elif this != protocol:
+            diff = sorted(k for k in set(this) | set(protocol) if this.get(k) != protocol.get(k))
+            raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
+        for policy, per_density in json.loads((d / "results.json").read_text()).items():
+            if policy in summaries:
+                raise ValueError(f"merge: policy {policy!r} appears in more than one folder")
+            summaries[policy] = per_density
+        with open(d / "trials.csv", newline="") as f:
+            rows = list(csv.reader(f))
+        trial_header = trial_header or rows[0]
+        trial_rows += rows[1:]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(summaries, indent=1))
+    (out / "protocol.json").write_text(json.dumps(protocol, indent=1))
+    _write_summary_csv(summaries, out / "results.csv")
+    with open(out / "trials.csv", "w", newline="") as f:
+        csv.writer(f).writerows([trial_header] + trial_rows)
+    plot_results(summaries, tuple(protocol["densities"]), out / "results.png")
+    return summaries
 
 
 def _csv(v):
@@ -565,7 +611,7 @@ def render_video(policy: EvalPolicy, protocol: Protocol, density: float, layout_
 
 
 # ------------------------------------------------------------------------------ CLI
-def main(argv=None) -> Evaluation:
+def main(argv=None) -> Evaluation | None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", "--checkpoint", dest="policies", action="append", default=[], metavar="SPEC",
                    help="stand, blind-walk, a checkpoint path or NAME=PATH (repeat for several)")
@@ -588,7 +634,20 @@ def main(argv=None) -> Evaluation:
     p.add_argument("--video-trial", type=int, default=0, help="layout index of the video trial")
     p.add_argument("--log-trajectories", action="store_true", help="write trajectory logs into OUT/trajectories/")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--merge", type=Path, nargs="+", default=None, metavar="DIR",
+                   help="combine earlier evaluations' folders (same protocol) into --out, run nothing")
     a = p.parse_args(argv)
+    if a.merge is not None:
+        if a.policies:
+            p.error("--merge combines finished evaluations; give no --policy with it")
+        try:
+            summaries = merge_results(a.merge, a.out)
+        except ValueError as e:
+            p.error(str(e))
+        densities = tuple(json.loads((a.out / "protocol.json").read_text())["densities"])
+        print(format_table(summaries, densities))
+        print(f"\nmerged into {a.out}/")
+        return None
     if not a.policies:
         p.error("give at least one --policy (stand, blind-walk, or a checkpoint path)")
     try:
