@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -18,7 +19,7 @@ from semloco.envs import EnvConfig, Go2Env
 from semloco.rl import metrics as M
 from semloco.rl.commands import CommandConfig, VelocityCommand
 from semloco.rl.evaluate import (HeadingHold, Protocol, density_key, evaluate, format_table, main, make_eval_env,
-                                 merge_results, run_trials)
+                                 merge_results, parse_merge_spec, run_trials)
 from semloco.rl.policies import BUILTIN_POLICIES, StandPolicy, load_policy
 
 SHORT = Protocol(densities=(10.0, 25.0), trials=3, time_limit_s=1.0)
@@ -455,6 +456,14 @@ def test_merged_evaluations_equal_one_joint_evaluation(tmp_path, capsys):
     for name in ("results.json", "protocol.json", "results.csv", "trials.csv"):
         assert (merged / name).read_text() == (joint / name).read_text(), name
     assert (merged / "results.png").stat().st_size > 0
+    # a baseline evaluated twice is kept once; a rename keeps two evaluations of one name apart
+    main(["--merge", str(tmp_path / "joint"), f"{tmp_path / 'a'}:stand=stand-again", str(tmp_path / "b"),
+          "--out", str(tmp_path / "renamed")])
+    renamed = json.loads((tmp_path / "renamed" / "results.json").read_text())
+    assert list(renamed) == ["stand", "blind-walk", "stand-again"]
+    assert renamed["stand-again"] == renamed["stand"]
+    rows = (tmp_path / "renamed" / "trials.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3 * 2 and sum(r.startswith("stand-again,") for r in rows) == 2
 
 
 def test_merge_refuses_other_protocols_and_repeated_policies(tmp_path):
@@ -463,8 +472,16 @@ def test_merge_refuses_other_protocols_and_repeated_policies(tmp_path):
     main(["--policy", "blind-walk", "--densities", "25", "--out", str(tmp_path / "b")] + common)
     with pytest.raises(ValueError, match="densities"):
         merge_results([tmp_path / "a", tmp_path / "b"], tmp_path / "m")
-    with pytest.raises(ValueError, match="more than one folder"):
-        merge_results([tmp_path / "a", tmp_path / "a"], tmp_path / "m")
+    shutil.copytree(tmp_path / "a", tmp_path / "c")                     # "stand" again, other results
+    results = json.loads((tmp_path / "c" / "results.json").read_text())
+    results["stand"]["10"]["D"] = 1.0
+    (tmp_path / "c" / "results.json").write_text(json.dumps(results))
+    with pytest.raises(ValueError, match="different results"):
+        merge_results([tmp_path / "a", tmp_path / "c"], tmp_path / "m")
+    with pytest.raises(ValueError, match="no policy 'ours'"):
+        merge_results([tmp_path / "a", tmp_path / "c"], tmp_path / "m", [{}, {"ours": "x"}])
+    with pytest.raises(ValueError, match="OLD=NEW"):
+        parse_merge_spec("runs/x:ours")
     with pytest.raises(ValueError, match="no results.json"):
         merge_results([tmp_path / "a", tmp_path], tmp_path / "m")
     with pytest.raises(SystemExit):

@@ -26,7 +26,7 @@ Examples::
     python -m semloco.rl.evaluate --policy stand --policy blind-walk --densities 10 25 --trials 20 --out runs/eval
     python -m semloco.rl.evaluate --checkpoint runs/cpu/rigid.pt --trials 500 --out runs/eval_cpu
     python -m semloco.rl.evaluate --policy ours=runs/cpu/rigid.pt --video runs/ours.mp4 --out runs/eval
-    python -m semloco.rl.evaluate --merge runs/eval_a runs/eval_b --out runs/eval_ab   # one table
+    python -m semloco.rl.evaluate --merge runs/eval_a runs/eval_b:ours=ours-v2 --out runs/eval_ab   # one table
 
 Writes into ``--out``: ``results.json`` (``{policy: {"10": {"D": m, "S": %, "C": %, ...}}}``),
 ``results.csv``, ``results.png``, ``trials.csv`` (one row per trial), ``protocol.json``, and with
@@ -499,19 +499,26 @@ def _write_summary_csv(summaries: dict[str, dict[str, dict]], path: Path) -> Non
                 w.writerow(row)
 
 
-def merge_results(dirs: list[Path], out: Path) -> dict[str, dict[str, dict]]:
+def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | None = None
+                  ) -> dict[str, dict[str, dict]]:
     """Combine the outputs of several evaluations run under the same protocol into ``out``.
 
-    Each of ``dirs`` holds what :func:`write_results` wrote. Trials are deterministic per
-    (policy, layout), so policies evaluated in separate runs compare as if run together. Raises
-    ``ValueError`` when the protocols differ (naming the fields) or a policy name repeats.
-    Writes ``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json``, ``results.png``.
+    Each of ``dirs`` holds what :func:`write_results` wrote; ``renames[i]`` maps policy names of
+    ``dirs[i]`` to new ones (two checkpoints both evaluated as ``ours``). Trials are deterministic
+    per (policy, layout), so policies evaluated in separate runs compare as if run together, and a
+    policy found in several folders with identical results (a baseline evaluated each time) is
+    kept once. Raises ``ValueError`` when the protocols differ (naming the fields) or one name
+    carries different results. Writes ``results.json``, ``results.csv``, ``trials.csv``,
+    ``protocol.json`` and ``results.png``.
     """
     dirs = [Path(d) for d in dirs]
+    renames = renames if renames is not None else [{} for _ in dirs]
     if len(dirs) < 2:
         raise ValueError("merge: give at least two evaluation folders")
+    if len(renames) != len(dirs):
+        raise ValueError(f"merge: {len(renames)} renames for {len(dirs)} folders")
     protocol, summaries, trial_rows, trial_header = None, {}, [], None
-    for d in dirs:
+    for d, rename in zip(dirs, renames):
         for name in ("results.json", "protocol.json", "trials.csv"):
             if not (d / name).is_file():
                 raise ValueError(f"merge: {d} has no {name} (not an evaluation folder?)")
@@ -521,14 +528,24 @@ def merge_results(dirs: list[Path], out: Path) -> dict[str, dict[str, dict]]:
         elif this != protocol:
             diff = sorted(k for k in set(this) | set(protocol) if this.get(k) != protocol.get(k))
             raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
-        for policy, per_density in json.loads((d / "results.json").read_text()).items():
-            if policy in summaries:
-                raise ValueError(f"merge: policy {policy!r} appears in more than one folder")
-            summaries[policy] = per_density
+        found = json.loads((d / "results.json").read_text())
+        unknown = sorted(set(rename) - set(found))
+        if unknown:
+            raise ValueError(f"merge: {d} has no policy {unknown[0]!r} to rename (it has {sorted(found)})")
+        kept = set()
+        for policy, per_density in found.items():
+            name = rename.get(policy, policy)
+            if name in summaries:
+                if summaries[name] != per_density:
+                    raise ValueError(f"merge: policy {name!r} has different results in two folders; "
+                                     f"rename one (DIR:{policy}=NEW)")
+                continue
+            summaries[name] = per_density
+            kept.add(policy)
         with open(d / "trials.csv", newline="") as f:
             rows = list(csv.reader(f))
         trial_header = trial_header or rows[0]
-        trial_rows += rows[1:]
+        trial_rows += [[rename.get(r[0], r[0])] + r[1:] for r in rows[1:] if r[0] in kept]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(summaries, indent=1))
@@ -538,6 +555,19 @@ def merge_results(dirs: list[Path], out: Path) -> dict[str, dict[str, dict]]:
         csv.writer(f).writerows([trial_header] + trial_rows)
     plot_results(summaries, tuple(protocol["densities"]), out / "results.png")
     return summaries
+
+
+def parse_merge_spec(spec: str) -> tuple[Path, dict[str, str]]:
+    """``"DIR"`` or ``"DIR:OLD=NEW[,OLD=NEW...]"`` → (folder, renames)."""
+    folder, sep, rest = spec.partition(":")
+    renames = {}
+    if sep:
+        for item in rest.split(","):
+            old, eq, new = item.partition("=")
+            if not eq or not old or not new:
+                raise ValueError(f"merge: {spec!r}: a rename is OLD=NEW, got {item!r}")
+            renames[old] = new
+    return Path(folder), renames
 
 
 def _csv(v):
@@ -634,14 +664,16 @@ def main(argv=None) -> Evaluation | None:
     p.add_argument("--video-trial", type=int, default=0, help="layout index of the video trial")
     p.add_argument("--log-trajectories", action="store_true", help="write trajectory logs into OUT/trajectories/")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--merge", type=Path, nargs="+", default=None, metavar="DIR",
-                   help="combine earlier evaluations' folders (same protocol) into --out, run nothing")
+    p.add_argument("--merge", nargs="+", default=None, metavar="DIR[:OLD=NEW]",
+                   help="combine earlier evaluations' folders (same protocol) into --out, renaming "
+                        "policies where given; runs nothing")
     a = p.parse_args(argv)
     if a.merge is not None:
         if a.policies:
             p.error("--merge combines finished evaluations; give no --policy with it")
         try:
-            summaries = merge_results(a.merge, a.out)
+            specs = [parse_merge_spec(spec) for spec in a.merge]
+            summaries = merge_results([d for d, _ in specs], a.out, [r for _, r in specs])
         except ValueError as e:
             p.error(str(e))
         densities = tuple(json.loads((a.out / "protocol.json").read_text())["densities"])
