@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import torch
 
-from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE, heading_to_world
+from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 
 # Cell-index slack (in cells) when computing each box's candidate window, so that a cell centre
 # lying exactly on a box edge is still tested; the exact inside test decides.
@@ -170,12 +170,16 @@ def sample_map_layers(
     box_height = box_height.to(dtype)
     box_cost = box_cost.to(dtype)
 
-    # World coordinates of every cell centre, [N, X*Y] each.
+    # World coordinates of every cell centre, [N * X * Y] each. This is semloco.geometry's
+    # heading_to_world (c·x − s·y + p_x, s·x + c·y + p_y) written separably over the grid axes:
+    # the same products and sums, so bit-identical to it (a cell is covered exactly when the world
+    # point other modules compute for it lies in the box), at a quarter of the cost.
     cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
-    centres = grid.cell_centres(dtype, device).reshape(1, -1, 2)
-    # (semloco.geometry's own transform, so that a cell is covered exactly when the world point
-    # other modules compute for it lies in the box.)
-    cell_wxy = heading_to_world(centres.expand(n, -1, -1), base_pose).reshape(-1, 2)
+    xs, ys = grid.axes(dtype, device)
+    c3, s3 = cos[:, :, None], sin[:, :, None]
+    xs3, ys3 = xs[None, :, None], ys[None, None, :]
+    cell_wx = ((c3 * xs3 - s3 * ys3) + base_pose[:, 0, None, None]).reshape(-1)
+    cell_wy = ((s3 * xs3 + c3 * ys3) + base_pose[:, 1, None, None]).reshape(-1)
 
     # Each box's footprint in the heading frame: centre (u, v), half extents of its rotated
     # bounding rectangle (eu, ev); hence the range of cell indices it can reach.
@@ -218,7 +222,8 @@ def sample_map_layers(
             nj.reshape(-1).index_select(0, cand),
         ], dim=1)
         # ... and float fields (box bounds, top height).
-        float_rows = torch.cat([boxes.reshape(-1, 4), box_height.reshape(-1, 1)], dim=1).index_select(0, cand)
+        float_rows = torch.cat([boxes.reshape(-1, 4).index_select(0, cand),
+                                box_height.reshape(-1, 1).index_select(0, cand)], dim=1)
         pair_box = torch.repeat_interleave(torch.arange(cand.numel(), device=device), counts,
                                            output_size=total)
         pi = int_rows.index_select(0, pair_box)
@@ -227,16 +232,19 @@ def sample_map_layers(
         row = torch.div(local, pi[:, 2], rounding_mode="floor")
         cell = pi[:, 1] + row * ny + (local - row * pi[:, 2])
 
-        wxy = cell_wxy.index_select(0, cell)
-        wx, wy = wxy[:, 0], wxy[:, 1]
+        wx, wy = cell_wx.index_select(0, cell), cell_wy.index_select(0, cell)
         inside = (wx >= pf[:, 0]) & (wx <= pf[:, 2]) & (wy >= pf[:, 1]) & (wy <= pf[:, 3])
 
+        # Only the pairs whose cell centre lies in the box go on (about half of them: the rest
+        # fill the corners of the index window of a box yawed in the heading frame).
+        keep = inside.nonzero().squeeze(1)
+        cell = cell.index_select(0, keep)
+        pair_height = pf[:, 4].index_select(0, keep)
+        box = cand.index_select(0, pair_box.index_select(0, keep))
+
         # Highest top wins; then the highest cost among equal tops; then the highest label.
-        # Pairs outside their box carry -1, which never beats the floor's 0.
-        pair_height = torch.where(inside, pf[:, 4], -1.0)
         height.scatter_reduce_(0, cell, pair_height, reduce="amax", include_self=True)
         top = pair_height == height.index_select(0, cell)
-        box = cand.index_select(0, pair_box)
         pair_cost = torch.where(top, box_cost.reshape(-1).index_select(0, box), 0.0)
         cost.scatter_reduce_(0, cell, pair_cost, reduce="amax", include_self=True)
         if label is not None:
