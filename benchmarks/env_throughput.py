@@ -13,8 +13,8 @@ tabulated before timing), so feet strike obstacles and the layouts recycle as in
 from __future__ import annotations
 
 import argparse
-import os
 import json
+import os
 
 import torch
 

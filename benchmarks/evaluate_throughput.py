@@ -16,8 +16,8 @@ its robot finishes, fails or times out (50 s).
 from __future__ import annotations
 
 import argparse
-import os
 import json
+import os
 import time
 
 import torch

@@ -11,8 +11,8 @@ representation alone. Printed as policy-steps/s and as a ratio to the same model
 from __future__ import annotations
 
 import argparse
-import os
 import copy
+import os
 import time
 
 import mujoco

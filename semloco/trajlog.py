@@ -57,7 +57,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from semloco import keys
-from semloco.robot import POLICY_DT
+from semloco.planning.gait import BEHAVIOUR_DIM
+from semloco.robot import BODY_CONTACT_PARTS, NUM_JOINTS, NUM_LEGS, POLICY_DT
 
 FORMAT_NAME = "semloco-trajectory"
 FORMAT_VERSION = 1
@@ -71,34 +72,34 @@ REQUIRED_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
     keys.BASE_QUAT: ((4,), "base orientation, world, (w, x, y, z)"),
     keys.BASE_LIN_VEL: ((3,), "base linear velocity, body frame (m/s)"),
     keys.BASE_ANG_VEL: ((3,), "base angular velocity, body frame (rad/s)"),
-    keys.JOINT_POS: ((12,), "joint angles (rad)"),
-    keys.JOINT_VEL: ((12,), "joint velocities (rad/s)"),
-    keys.FOOT_POS: ((4, 3), "foot sphere centres, world (m)"),
-    keys.FOOT_CONTACT: ((4,), "foot touches the floor (bool)"),
+    keys.JOINT_POS: ((NUM_JOINTS,), "joint angles (rad)"),
+    keys.JOINT_VEL: ((NUM_JOINTS,), "joint velocities (rad/s)"),
+    keys.FOOT_POS: ((NUM_LEGS, 3), "foot sphere centres, world (m)"),
+    keys.FOOT_CONTACT: ((NUM_LEGS,), "foot touches the floor (bool)"),
 }
 """Keys every log holds: ``{key: (trailing shape, description)}``."""
 
 PLANNER_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
     keys.COMMAND: ((3,), "velocity command (v_x, v_y, omega_z), heading frame"),
-    keys.FOOT_SWING: ((4,), "scheduled swing (bool)"),
-    keys.SWING_PROGRESS: ((4,), "normalised swing progress phi_swing in [0, 1]"),
-    keys.BEHAVIOUR: ((13,), "behaviour parameters B_t"),
-    keys.FOOT_TARGET_WORLD: ((4, 2), "planned footholds, world (m)"),
+    keys.FOOT_SWING: ((NUM_LEGS,), "scheduled swing (bool)"),
+    keys.SWING_PROGRESS: ((NUM_LEGS,), "normalised swing progress phi_swing in [0, 1]"),
+    keys.BEHAVIOUR: ((BEHAVIOUR_DIM,), "behaviour parameters B_t"),
+    keys.FOOT_TARGET_WORLD: ((NUM_LEGS, 2), "planned footholds, world (m)"),
 }
 """Keys written by the gait-clock / planner transforms, logged when the env has them."""
 
 OPTIONAL_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
-    keys.FOOT_TARGET: ((4, 2), "planned footholds, heading frame (m)"),
-    keys.FOOT_PHASE: ((4,), "per-foot phase in [0, 1)"),
+    keys.FOOT_TARGET: ((NUM_LEGS, 2), "planned footholds, heading frame (m)"),
+    keys.FOOT_PHASE: ((NUM_LEGS,), "per-foot phase in [0, 1)"),
     keys.GAIT_PHASE: ((1,), "gait phase in [0, 1)"),
-    keys.FOOT_TARGET_SAFE: ((4,), "a collision-free candidate existed (bool)"),
+    keys.FOOT_TARGET_SAFE: ((NUM_LEGS,), "a collision-free candidate existed (bool)"),
     keys.BASE_POSE: ((3,), "planar base pose (x, y, yaw), world"),
-    keys.JOINT_TORQUE: ((12,), "applied joint torques (N m)"),
-    keys.JOINT_TARGET: ((12,), "PD targets (rad)"),
-    keys.FOOT_OBSTACLE_CONTACT: ((4,), "foot touched an obstacle this step (bool)"),
-    keys.BODY_CONTACT: ((13,), "non-foot part touched anything this step (bool)"),
+    keys.JOINT_TORQUE: ((NUM_JOINTS,), "applied joint torques (N m)"),
+    keys.JOINT_TARGET: ((NUM_JOINTS,), "PD targets (rad)"),
+    keys.FOOT_OBSTACLE_CONTACT: ((NUM_LEGS,), "foot touched an obstacle this step (bool)"),
+    keys.BODY_CONTACT: ((len(BODY_CONTACT_PARTS),), "non-foot part touched anything this step (bool)"),
     keys.DENSITY: ((1,), "obstacles per m^2 of the layout"),
-    ACTION: ((12,), "action that led to this state"),
+    ACTION: ((NUM_JOINTS,), "action that led to this state"),
     DONE: ((1,), "the episode ended at this step (bool)"),
     "terminated": ((1,), "terminated at this step (bool)"),
     "truncated": ((1,), "truncated at this step (bool)"),

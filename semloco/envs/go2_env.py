@@ -463,13 +463,12 @@ class Go2Env(EnvBase):
             if cfg.terminate_on_trunk_contact:
                 terminated |= body_contact[:, 0]
             truncated = (self._step_count >= cfg.episode_steps) & ~terminated
+            out["reward"] = torch.zeros(n, 1)  # the env's own reward is zero (transforms write it)
         else:
             terminated = truncated = done
         out["terminated"] = terminated[:, None]
         out["truncated"] = truncated[:, None]
         out["done"] = (terminated | truncated)[:, None]
-        if done is None:  # a step, not a reset: the env's own reward is zero (transforms write it)
-            out["reward"] = torch.zeros(n, 1)
         td = TensorDict(out, batch_size=[n])
         return td if self.device == torch.device("cpu") else td.to(self.device)
 

@@ -331,7 +331,7 @@ class DensityCurriculumTransform(Transform):
 
     def __init__(self, config: DensityConfig, num_envs: int):
         super().__init__(in_keys=[keys.BASE_LIN_VEL, keys.COMMAND], out_keys=[])
-        self.config, self.sigma = config, config.sigma
+        self.config = config
         self.curriculum = DensityCurriculum(config, num_envs)
         self.register_buffer("_sum", torch.zeros(num_envs))
         self.register_buffer("_count", torch.zeros(num_envs))
@@ -352,7 +352,7 @@ class DensityCurriculumTransform(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         lin, _ = heading_velocity(next_tensordict)
         err = (lin - next_tensordict.get(keys.COMMAND)[:, :2]).square().sum(-1)
-        self._sum += torch.exp(-err / self.sigma)
+        self._sum += torch.exp(-err / self.config.sigma)
         self._count += 1
         done = next_tensordict.get("done").reshape(-1)
         if done.any():
