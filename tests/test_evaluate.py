@@ -21,6 +21,7 @@ from semloco.rl.commands import CommandConfig, VelocityCommand
 from semloco.rl.evaluate import (HeadingHold, Protocol, density_key, evaluate, format_table, main, make_eval_env,
                                  merge_results, parse_merge_spec, run_trials)
 from semloco.rl.policies import BUILTIN_POLICIES, StandPolicy, load_policy
+from semloco.versions import package_versions
 
 SHORT = Protocol(densities=(10.0, 25.0), trials=3, time_limit_s=1.0)
 """A protocol that runs in seconds: 50 policy steps per trial."""
@@ -431,6 +432,8 @@ def test_cli_writes_json_csv_png_and_prints_the_table(tmp_path, capsys):
     assert results["stand"]["10"]["C"] is None  # no footstep: undefined, JSON null
     for name in ("results.csv", "results.png", "trials.csv", "protocol.json"):
         assert (out / name).stat().st_size > 0
+    versions = json.loads((out / "protocol.json").read_text())["versions"]
+    assert versions == package_versions() and {"torch", "torchrl", "mujoco", "pinocchio", "numpy"} <= set(versions)
     assert len((out / "trials.csv").read_text().strip().splitlines()) == 1 + 4
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 from semloco.rl.train import build_config, load_checkpoint, train
+from semloco.versions import package_versions
 
 TINY = ["num_envs=8", "ppo.steps_per_env=4", "ppo.epochs=1", "ppo.minibatches=2", "checkpoint_every=2",
         "stages.0.max_env_steps=128", "stages.1.max_env_steps=64", "probe_seconds=1.5"]
@@ -35,6 +37,9 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
         assert torch.equal(a[k], b[k]), k
     rows = list(csv.DictReader(open(tmp_path / "b" / "metrics.csv")))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 1, 2]
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["versions"] == package_versions()          # the stack the run was made with
+    assert summary["versions"]["torch"].startswith(torch.__version__.split("+")[0])
 
 
 def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):

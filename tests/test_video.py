@@ -15,7 +15,8 @@ def test_foothold_markers_are_coloured_by_safety():
     targets = torch.tensor([[0.3, 0.1], [0.3, -0.1], [-0.2, 0.1], [-0.2, -0.1]])
     m = foothold_markers(targets, torch.tensor([True, False, True, True]))
     assert [mk.rgba for mk in m] == [SAFE_RGBA, UNSAFE_RGBA, SAFE_RGBA, SAFE_RGBA]
-    assert [mk.pos[:2] for mk in m] == pytest.approx([tuple(t) for t in targets.tolist()])
+    positions = np.array([mk.pos[:2] for mk in m], dtype=float)
+    np.testing.assert_allclose(positions, targets.numpy(), atol=1e-6)
     assert all(mk.type == mujoco.mjtGeom.mjGEOM_CYLINDER for mk in m)
 
 

@@ -65,6 +65,7 @@ from semloco.rl.policies import EvalPolicy, load_policy, unique_names
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import MultiplicativeReward, PrivilegedObservation
 from semloco.robot import POLICY_DT
+from semloco.versions import package_versions
 
 PAPER_DENSITIES = (10.0, 15.0, 20.0, 25.0)
 
@@ -454,6 +455,9 @@ def _json_ready(obj):
 
 
 CSV_COLUMNS = ("D", "S", "C", "C_weighted", "leg_contact", "trunk_contact")
+VERSIONS_KEY = "versions"
+"""Entry of ``protocol.json`` holding :func:`semloco.versions.package_versions` of the run (a merge
+of runs on one stack keeps it once, of runs on several stacks keeps each folder's)."""
 
 
 def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
@@ -463,7 +467,8 @@ def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
     paths = {name: out / name for name in ("results.json", "results.csv", "trials.csv", "protocol.json",
                                            "results.png")}
     paths["results.json"].write_text(json.dumps(_json_ready(result.summaries), indent=1))
-    paths["protocol.json"].write_text(json.dumps(_json_ready(asdict(result.protocol)), indent=1))
+    protocol = {**_json_ready(asdict(result.protocol)), VERSIONS_KEY: package_versions()}
+    paths["protocol.json"].write_text(json.dumps(protocol, indent=1))
     _write_summary_csv(result.summaries, paths["results.csv"])
     with open(paths["trials.csv"], "w", newline="") as f:
         w = csv.writer(f)
@@ -518,11 +523,14 @@ def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | N
     if len(renames) != len(dirs):
         raise ValueError(f"merge: {len(renames)} renames for {len(dirs)} folders")
     protocol, summaries, trial_rows, trial_header = None, {}, [], None
+    versions: dict[str, dict] = {}
     for d, rename in zip(dirs, renames):
         for name in ("results.json", "protocol.json", "trials.csv"):
             if not (d / name).is_file():
                 raise ValueError(f"merge: {d} has no {name} (not an evaluation folder?)")
         this = json.loads((d / "protocol.json").read_text())
+        # the package versions are a record, not part of the protocol
+        versions[str(d)] = this.pop(VERSIONS_KEY, None)
         if protocol is None:
             protocol = this
         elif this != protocol:
@@ -549,6 +557,8 @@ def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(summaries, indent=1))
+    distinct = {json.dumps(v, sort_keys=True) for v in versions.values()}
+    protocol[VERSIONS_KEY] = next(iter(versions.values())) if len(distinct) == 1 else versions
     (out / "protocol.json").write_text(json.dumps(protocol, indent=1))
     _write_summary_csv(summaries, out / "results.csv")
     with open(out / "trials.csv", "w", newline="") as f:

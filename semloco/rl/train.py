@@ -34,6 +34,7 @@ from tqdm import tqdm
 from semloco.rl.config import PRESETS, TrainConfig, apply_overrides, preset
 from semloco.rl.networks import Actor, Critic
 from semloco.rl.ppo import PPOTrainer, velocity_probe
+from semloco.versions import package_versions
 
 CHECKPOINT_FORMAT = 1
 CSV_FIRST = ("stage", "iteration", "env_steps", "time_s", "episode_return", "episode_length", "fall_rate",
@@ -120,6 +121,10 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
     actor = critic = log_std = None
     summary = dict(resume["summary"]) if resume else {"preset": cfg.preset, "ablation": cfg.ablation,
                                                          "device": str(device), "stages": {}}
+    versions = package_versions()
+    if summary.get("versions", versions) != versions:  # resumed on another stack: keep both
+        summary["versions_before_resume"] = summary["versions"]
+    summary["versions"] = versions
     total_iters = resume["total_iterations"] if resume else 0
     steps_before = resume["steps_before_stage"] if resume else 0
     for pos in range(start_pos, len(stages)):
