@@ -3,7 +3,7 @@
     python benchmarks/evaluate_throughput.py                          # 500 trials at rho = 25, 250 envs
     python benchmarks/evaluate_throughput.py --trials 40 --num-envs 40 --policy stand
 
-Runs the trials of one density exactly as ``python -m semloco.rl.evaluate`` does (transform chain,
+Runs the trials of one density exactly as ``python -m semloco.benchmark`` does (transform chain,
 policy, footstep metrics, refilling envs as trials end), and, interleaved with it (one step in four,
 off the evaluation's clock), steps a bare ``Go2Env`` of the same configuration and batch size
 with the open-loop stepping action. The ratio of env steps per second (evaluation ÷ bare env,
@@ -21,11 +21,12 @@ import os
 import time
 
 import torch
-
 from _common import machine, stepping_action
+
+from semloco.benchmark.policies import load_policy
+from semloco.benchmark.protocol import Protocol, make_eval_env
+from semloco.benchmark.runner import run_trials
 from semloco.envs import Go2Env
-from semloco.rl.evaluate import Protocol, make_eval_env, run_trials
-from semloco.rl.policies import load_policy
 
 
 class _InterleavedBareEnv:

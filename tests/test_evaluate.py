@@ -15,12 +15,14 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from semloco import keys
+from semloco.benchmark import metrics as M
+from semloco.benchmark.cli import main
+from semloco.benchmark.policies import BUILTIN_POLICIES, StandPolicy, load_policy
+from semloco.benchmark.protocol import HeadingHold, Protocol, density_key, make_eval_env
+from semloco.benchmark.report import format_table, merge_results, parse_merge_spec
+from semloco.benchmark.runner import evaluate, run_trials
 from semloco.envs import EnvConfig, Go2Env
-from semloco.rl import metrics as M
 from semloco.rl.commands import CommandConfig, VelocityCommand
-from semloco.rl.evaluate import (HeadingHold, Protocol, density_key, evaluate, format_table, main, make_eval_env,
-                                 merge_results, parse_merge_spec, run_trials)
-from semloco.rl.policies import BUILTIN_POLICIES, StandPolicy, load_policy
 from semloco.versions import package_versions
 
 SHORT = Protocol(densities=(10.0, 25.0), trials=3, time_limit_s=1.0)
@@ -326,7 +328,7 @@ def test_eval_env_has_the_heading_hold_after_the_command():
 # ------------------------------------------------------------------------------ layouts
 _LAYOUT_SCRIPT = """
 import hashlib, torch
-from semloco.rl.evaluate import Protocol
+from semloco.benchmark.protocol import Protocol
 from semloco.envs import Go2Env
 env = Go2Env(Protocol(layout_seed=7).env_config(20.0, {n}, nthread=1))
 env.set_layout_index(torch.tensor({idx}))
@@ -489,3 +491,13 @@ def test_merge_refuses_other_protocols_and_repeated_policies(tmp_path):
         merge_results([tmp_path / "a", tmp_path], tmp_path / "m")
     with pytest.raises(SystemExit):
         main(["--merge", str(tmp_path / "a"), "--policy", "stand", "--out", str(tmp_path / "m")])
+
+
+def test_benchmark_cli_runs_as_a_module_and_under_its_old_name():
+    import subprocess
+    import sys
+
+    for module in ("semloco.benchmark", "semloco.rl.evaluate"):
+        done = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert "Table I" in done.stdout and "--merge" in done.stdout, module

@@ -10,10 +10,16 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from semloco import robot
+from semloco.benchmark.policies import load_actor
 from semloco.rl import observation as ob
-from semloco.rl.export import INPUT_NAMES, DeployablePolicy, example_inputs, export_policy, main
+from semloco.rl.export import (
+    INPUT_NAMES,
+    DeployablePolicy,
+    example_inputs,
+    export_policy,
+    main,
+)
 from semloco.rl.networks import ACTOR_IN_KEYS, make_actor
-from semloco.rl.policies import load_actor
 
 TINY = ["num_envs=8", "ppo.steps_per_env=4", "stages.0.max_env_steps=64", "stages.1.max_env_steps=32", "nthread=1"]
 
@@ -37,8 +43,8 @@ def exported(checkpoint, tmp_path_factory):
 
 def _observations(checkpoint, n=6):
     """Observation parts from the evaluation env the checkpoint runs in, after a few steps."""
-    from semloco.rl.evaluate import Protocol, make_eval_env
-    from semloco.rl.policies import load_policy
+    from semloco.benchmark.policies import load_policy
+    from semloco.benchmark.protocol import Protocol, make_eval_env
 
     policy = load_policy(str(checkpoint))
     env = make_eval_env(policy, Protocol(), 25.0, n, nthread=1)

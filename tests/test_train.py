@@ -51,7 +51,7 @@ def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
 
 
 def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
-    from semloco.rl.policies import load_policy
+    from semloco.benchmark.policies import load_policy
     from semloco.rl.train import main, slim_checkpoint
 
     cfg = build_config("smoke", TINY, None, 0)

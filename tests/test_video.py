@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from semloco.rl.video import (SAFE_RGBA, UNSAFE_RGBA, contact_markers, foothold_markers, layout_markers,
-                              rendering_unavailable, track_markers)
+from semloco.benchmark.video import (
+    SAFE_RGBA,
+    UNSAFE_RGBA,
+    contact_markers,
+    foothold_markers,
+    layout_markers,
+    rendering_unavailable,
+    track_markers,
+)
 
 
 def test_foothold_markers_are_coloured_by_safety():
@@ -44,8 +51,9 @@ def gl():
 def test_render_a_few_frames_to_a_tiny_mp4(gl, tmp_path):
     import imageio.v2 as imageio
 
-    from semloco.rl.evaluate import Protocol, render_video
-    from semloco.rl.policies import load_policy
+    from semloco.benchmark.policies import load_policy
+    from semloco.benchmark.protocol import Protocol
+    from semloco.benchmark.video import render_video
 
     path = tmp_path / "trial.mp4"
     protocol = Protocol(densities=(25.0,), trials=1, time_limit_s=0.2)   # 10 policy steps
@@ -59,9 +67,9 @@ def test_render_a_few_frames_to_a_tiny_mp4(gl, tmp_path):
 
 
 def test_renderer_draws_markers(gl):
+    from semloco.benchmark.protocol import Protocol
+    from semloco.benchmark.video import Marker, OffscreenRenderer
     from semloco.envs import Go2Env
-    from semloco.rl.evaluate import Protocol
-    from semloco.rl.video import Marker, OffscreenRenderer
 
     env = Go2Env(Protocol().env_config(10.0, 1, nthread=1))
     env.reset()

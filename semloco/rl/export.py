@@ -38,11 +38,11 @@ import torch
 from torch import nn
 
 from semloco import robot
+from semloco.benchmark.policies import load_actor
 from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 from semloco.planning.gait import BEHAVIOUR_FIELDS
 from semloco.rl import observation as ob
 from semloco.rl.networks import _PROPRIO_IN_VECTOR, Actor
-from semloco.rl.policies import load_actor
 
 FORMAT_NAME = "semloco-policy"
 FORMAT_VERSION = 1

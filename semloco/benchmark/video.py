@@ -33,6 +33,10 @@ import torch
 from tensordict import TensorDictBase
 
 from semloco import keys, robot
+from semloco.benchmark.metrics import TrialRecords
+from semloco.benchmark.policies import EvalPolicy
+from semloco.benchmark.protocol import Protocol, density_key, make_eval_env
+from semloco.benchmark.runner import run_trials
 from semloco.envs.catalogue import class_table
 from semloco.envs.layout import sample_track_layout
 from semloco.envs.sim import STATE_SPEC, fragility_rgba
@@ -186,7 +190,7 @@ class OffscreenRenderer:
 
 
 class TrialVideo:
-    """Callback for :func:`semloco.rl.evaluate.run_trials` that films env 0 of ``env``.
+    """Callback for :func:`semloco.benchmark.runner.run_trials` that films env 0 of ``env``.
 
     Called with each env output (the reset, then every step); renders every
     ``round(50 / fps)``-th policy step and streams it to ``path`` (H.264 mp4 through
@@ -266,3 +270,27 @@ class TrialVideo:
             self._writer.close()
             self._writer = None
         self.renderer.close()
+
+
+# ------------------------------------------------------------------------------ one trial, filmed
+def render_video(policy: EvalPolicy, protocol: Protocol, density: float, layout_index: int, path: Path, *,
+                 nthread: int | None = None, seed: int = 0, fps: int = 25, width: int = 640,
+                 height: int = 360) -> TrialRecords:
+    """Render trial ``layout_index`` of ``density`` to ``path`` (mp4); returns its record.
+
+    The trial is run again alone; it is the same trial as in the batched evaluation (a trial
+    depends only on its layout and the policy)."""
+    env = make_eval_env(policy, protocol, density, 1, nthread, seed)
+    try:
+        video = TrialVideo(env, path, fps=fps, width=width, height=height,
+                           title=f"{policy.name}  rho {density_key(density)}/m^2  layout {layout_index}",
+                           track_length=protocol.track_length, track_width=protocol.track_width)
+        try:
+            rec = run_trials(env, policy.module, protocol, [layout_index], on_step=video)
+        finally:
+            video.close()
+    finally:
+        env.close()
+    return rec
+
+

@@ -1,6 +1,6 @@
 """The benchmark's metrics as pure functions of logged tensors.
 
-Definitions (the evaluation protocol is in :mod:`semloco.rl.evaluate` and ``docs/evaluation.md``):
+Definitions (the evaluation protocol is in :mod:`semloco.benchmark` and ``docs/evaluation.md``):
 
 * **D**, distance before failure (m): the furthest base x reached along the track during the
   trial, clamped to ``[0, L]``; a trial that reaches the end counts the full track length ``L``.
