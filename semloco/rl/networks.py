@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
 from torch import nn
+from torch.autograd.function import once_differentiable
+from torch.nn import functional as F
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
 from semloco.geometry import MAP_SHAPE
@@ -60,7 +62,8 @@ class MapEncoder(nn.Module):
     """Strided CNN: ``[N, 2, 30, 24]`` → ``[N, features]``.
 
     Two stride-2 3×3 convolutions (30×24 → 15×12 → 8×6) keep single 5 cm cells visible to the
-    first layer; no pooling (pooling layers made a probe encoder 6× slower on a CPU).
+    first layer; no pooling (pooling layers made a probe encoder 6× slower on a CPU). On a CPU the
+    convolutions' input gradient takes the sub-pixel route (:class:`_StridedConv`).
     """
 
     def __init__(self, channels: tuple[int, int] = (8, 16), features: int = 64):
@@ -76,7 +79,53 @@ class MapEncoder(nn.Module):
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
         batch = maps.shape[:-3]
-        return self.head(self.conv(maps.reshape(-1, 2, *MAP_SHAPE))).reshape(*batch, -1)
+        x = maps.reshape(-1, 2, *MAP_SHAPE)
+        if x.device.type == "cpu" and torch.is_grad_enabled():
+            for layer in self.conv:
+                x = _StridedConv.apply(x, layer.weight, layer.bias) if isinstance(layer, nn.Conv2d) else layer(x)
+        else:
+            x = self.conv(x)
+        return self.head(x).reshape(*batch, -1)
+
+
+class _StridedConv(torch.autograd.Function):
+    """A 3×3, stride-2, padding-1 convolution whose input gradient is computed as a stride-1 2×2
+    convolution with 4× the channels followed by a pixel shuffle (the sub-pixel form of the
+    transposed convolution). Same numbers as ``F.conv2d``'s gradient, but oneDNN's strided
+    backward-data kernel took 2× as long on these few-channel maps (benchmarks/train_throughput.py)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        return F.conv2d(x, weight, bias, stride=2, padding=1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            out = F.conv2d(F.pad(grad, (0, 1, 0, 1)), _subpixel_kernel(weight))
+            grad_x = F.pixel_shuffle(out, 2)[..., :x.shape[-2], :x.shape[-1]]
+        _, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            grad, x, weight, [weight.shape[0]], [2, 2], [1, 1], [1, 1], False, [0, 0], 1,
+            [False, ctx.needs_input_grad[1], ctx.needs_input_grad[2]])
+        return grad_x, grad_w, grad_b
+
+
+# Output row 2k + r of the transposed convolution gathers input rows k + d through kernel row a.
+_SUBPIXEL_TAPS = {(0, 0): 1, (1, 1): 0, (1, 0): 2}  # (r, d) -> a
+
+
+def _subpixel_kernel(weight: torch.Tensor) -> torch.Tensor:
+    """``[O, C, 3, 3]`` stride-2 kernel → ``[4C, O, 2, 2]`` stride-1 kernel of its transpose
+    (output channel ``4c + 2 r_y + r_x``, the order ``pixel_shuffle`` expects)."""
+    out_ch, in_ch = weight.shape[:2]
+    k = weight.new_zeros(in_ch, 2, 2, out_ch, 2, 2)
+    for (ry, dy), a in _SUBPIXEL_TAPS.items():
+        for (rx, dx), b in _SUBPIXEL_TAPS.items():
+            k[:, ry, rx, :, dy, dx] = weight[:, :, a, b].T
+    return k.reshape(4 * in_ch, out_ch, 2, 2)
 
 
 class EmpiricalNormalizer(nn.Module):
@@ -140,9 +189,16 @@ class Actor(nn.Module):
         v_hat = self.estimate_velocity(proprio).detach()
         return ob.assemble_observation(command, behaviour, v_hat, proprio, maps)
 
+    def vector(self, command, behaviour, v_hat, proprio) -> torch.Tensor:
+        """O_t's first 73 entries ``[N, 73]`` (what the normaliser sees), v̂ detached."""
+        return torch.cat([command, behaviour, v_hat.detach(), proprio], -1)
+
     def forward(self, command, behaviour, proprio, maps):
-        obs = self.observation(command, behaviour, proprio, maps)
-        return self.act(obs), obs[..., ob.PROPRIO_SLICES["lin_vel_estimate"]]
+        """``(loc [N, 12], v̂ [N, 3])``: the same numbers as ``act(observation(...))``, without
+        assembling O_t; v̂ keeps its graph so that one estimator pass also serves its regression loss."""
+        v_hat = self.estimate_velocity(proprio)
+        vector = self.normalizer(self.vector(command, behaviour, v_hat, proprio))
+        return self.mlp(torch.cat([vector, self.encoder(maps)], -1)), v_hat
 
 
 class Critic(nn.Module):
