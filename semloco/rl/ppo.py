@@ -13,21 +13,22 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from functools import partial
 
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor,
-                                 make_critic)
+from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
+                                 make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
 
@@ -66,13 +67,82 @@ class PPOConfig:
             raise ValueError("gamma must lie in (0, 1] and lmbda in [0, 1]")
 
 
-def make_advantage(value_module, ppo: PPOConfig) -> GAE:
-    """GAE(γ, λ) over ``[N, T]`` batches (time last): writes ``advantage`` and ``value_target``.
+class Advantage:
+    """GAE(γ, λ) over ``[N, T]`` batches (time last): writes ``state_value``, ``("next", "state_value")``,
+    ``advantage`` and ``value_target``.
 
     A terminated step does not bootstrap; a truncated one (time limit) bootstraps from the value
-    of its true next observation; both cut the λ-trace.
+    of its true next observation; both cut the λ-trace (TorchRL's :class:`GAE` does the recursion).
+    The critic runs once per distinct state: the next state of step t is the root state of step
+    t + 1 unless the episode ended there (the env was reset) or t is the batch's last step, so
+    only those next states get a pass of their own.
     """
-    return GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=value_module, average_gae=False)
+
+    def __init__(self, value_module, ppo: PPOConfig):
+        self.value_module = value_module
+        self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=None, average_gae=False)
+
+    @torch.no_grad()
+    def __call__(self, data: TensorDictBase) -> TensorDictBase:
+        in_keys = self.value_module.in_keys
+        nxt = data.get("next")
+        value = self.value_module(data.select(*in_keys)).get("state_value")
+        own = nxt.get("done").reshape(value.shape[:-1]).clone()
+        own[..., -1] = True
+        next_value = torch.empty_like(value)
+        next_value[..., :-1, :] = value[..., 1:, :]
+        next_value[own] = self.value_module(nxt.select(*in_keys)[own]).get("state_value")
+        data.set("state_value", value)
+        data.set(("next", "state_value"), next_value)
+        return self.gae(data)
+
+
+def make_advantage(value_module, ppo: PPOConfig) -> Advantage:
+    """The advantage estimator of PPO (:class:`Advantage`)."""
+    return Advantage(value_module, ppo)
+
+
+class SemLocoPPOLoss(ClipPPOLoss):
+    """TorchRL's clipped PPO loss plus the velocity estimator's regression loss.
+
+    The estimator's output comes from the same actor pass that gives the log-probabilities (the
+    actor returns v̂ with its graph; the policy MLP sees it detached), so the estimator runs once
+    per minibatch. Adds ``loss_estimator`` (``estimator_coeff`` × MSE) and ``estimator_mse``.
+    """
+
+    def __init__(self, actor_network, critic_network, *, estimator_coeff: float = 1.0, **kwargs):
+        super().__init__(actor_network, critic_network, **kwargs)
+        self.estimator_coeff = estimator_coeff
+        self._estimate: torch.Tensor | None = None
+
+    def _get_cur_log_prob(self, tensordict, params=None):
+        out = super()._get_cur_log_prob(tensordict, params)
+        if params is None:  # the current policy's pass; the loss's copy of the batch now holds v̂
+            self._estimate = tensordict.get(LIN_VEL_ESTIMATE)
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        estimate, self._estimate = self._estimate, None
+        mse = (estimate - tensordict.get(ob.LIN_VEL_TARGET)).square().sum(-1).mean()
+        out.set("loss_estimator", self.estimator_coeff * mse)
+        out.set("estimator_mse", mse.detach())
+        return out
+
+
+class Stopwatch:
+    """Wall-clock seconds per named part of an iteration (``with watch("gae"): ...``)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
 
 
 def explained_variance(value: torch.Tensor, target: torch.Tensor) -> float:
@@ -122,54 +192,75 @@ class EpisodeTracker:
 
 
 class PPOTrainer:
-    """One training stage: env, networks, loss, optimiser, collector."""
+    """One training stage: env, networks, loss, optimiser, collector.
+
+    ``workers`` > 1 steps ``num_envs / workers`` envs in each of that many processes (TorchRL's
+    ``MultiSyncCollector``). ``async_collection`` runs the collector processes side by side with
+    the learner (TorchRL's ``MultiAsyncCollector``): while one batch trains, the next is being
+    collected by the policy of before the update, so each batch is one update behind the learner.
+    PPO's ratio stays the importance ratio to the policy that acted: the loss divides by the
+    log-probabilities stored with the actions, i.e. those of the policy that collected them.
+    Each iteration then trains on one process's batch (``num_envs / workers`` envs × T steps).
+    """
 
     def __init__(self, task: TaskConfig, ppo: PPOConfig = PPOConfig(), networks: NetworkConfig = NetworkConfig(),
                  *, device: str | torch.device = "cpu", actor: Actor | None = None, critic: Critic | None = None,
-                 log_std: torch.Tensor | None = None, workers: int = 1):
+                 log_std: torch.Tensor | None = None, workers: int = 1, async_collection: bool = False):
         if workers < 1 or task.env.num_envs % workers:
             raise ValueError(f"workers: {workers} must be >= 1 and divide num_envs = {task.env.num_envs}")
         self.task, self.ppo, self.device = task, ppo, torch.device(device)
-        self.env = make_env(task if workers == 1 else worker_tasks(task, workers)[0])
         self.num_envs = task.env.num_envs
+        self.workers, self.async_collection = workers, async_collection
         self.actor_net = (actor or Actor(networks)).to(self.device)
         self.critic_net = (critic or Critic(networks)).to(self.device)
         self.policy = make_actor(self.actor_net, init_log_std=networks.init_log_std).to(self.device)
         if log_std is not None:
             self.log_std_param.data.copy_(log_std)
         self.value = make_critic(self.critic_net).to(self.device)
-        self.loss = ClipPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon,
-                                entropy_coeff=ppo.entropy_coeff, critic_coeff=ppo.critic_coeff,
-                                loss_critic_type="l2", normalize_advantage=True, clip_value=ppo.clip_value)
+        self.loss = self._make_loss()
         self.gae = make_advantage(self.value, ppo)
-        params = list(self.policy.parameters()) + list(self.value.parameters())
-        self.optimizer = torch.optim.Adam(_unique(params), lr=ppo.learning_rate)
+        self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
+        self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
-        self.frames_per_batch = self.num_envs * ppo.steps_per_env
-        self.workers = workers
-        if workers > 1:
-            # One env batch per process (TorchRL's MultiSyncCollector); env state stays in the workers.
-            self.env.close()
-            self.env = None
-            self.collector = MultiSyncCollector(
-                [partial(make_env, t) for t in worker_tasks(task, workers)], self.policy,
-                frames_per_batch=self.frames_per_batch, total_frames=-1, policy_device=self.device,
-                env_device="cpu", storing_device="cpu", exploration_type=ExplorationType.RANDOM,
-                auto_register_policy_transforms=False)
-        else:
-            self.collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
-                                       total_frames=-1, policy_device=self.device, env_device="cpu",
-                                       storing_device="cpu", auto_register_policy_transforms=False,
-                                       exploration_type=ExplorationType.RANDOM)
+        envs_per_batch = self.num_envs // workers if async_collection else self.num_envs
+        self.frames_per_batch = envs_per_batch * ppo.steps_per_env
+        self.env = None
+        self.collector = self._make_collector()
         self._iterator = iter(self.collector)
         self._loss_keys = tuple(dict.fromkeys(
             list(ACTOR_IN_KEYS) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
-        self.episodes = EpisodeTracker(self.num_envs)
+        self.episodes = EpisodeTracker(envs_per_batch)
         self.iterations = 0
         self.env_steps = 0
+
+    def _make_loss(self) -> SemLocoPPOLoss:
+        ppo = self.ppo
+        # functional=False: the loss calls the modules with their own parameters instead of swapping
+        # in a functional copy on every call.
+        return SemLocoPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
+                              critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
+                              clip_value=ppo.clip_value, estimator_coeff=ppo.estimator_coeff, functional=False)
+
+    def _make_optimizer(self, params, lr: float) -> torch.optim.Optimizer:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+
+    def _make_collector(self):
+        common = dict(frames_per_batch=self.frames_per_batch, total_frames=-1, policy_device=self.device,
+                      env_device="cpu", storing_device="cpu", exploration_type=ExplorationType.RANDOM,
+                      auto_register_policy_transforms=False)
+        if self.workers == 1 and not self.async_collection:
+            self.env = make_env(self.task)
+            # return_same_td: the batch is the collector's own buffer (no copy of every map per
+            # iteration); the next collection overwrites it, after this iteration is done with it.
+            return Collector(self.env, self.policy, return_same_td=True, **common)
+        # One env batch per process; env state stays in the workers.
+        factories = [partial(make_env, t) for t in worker_tasks(self.task, self.workers)]
+        if self.async_collection:
+            return MultiAsyncCollector(factories, self.policy, **common)
+        return MultiSyncCollector(factories, self.policy, **common)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -191,31 +282,38 @@ class PPOTrainer:
 
     # ------------------------------------------------------------------ one iteration
     def iteration(self) -> dict[str, float]:
-        """Collect one batch and update; returns the iteration's metrics."""
+        """Collect one batch and update; returns the iteration's metrics (``time/<part>``: seconds
+        spent in each part of this iteration)."""
+        watch = Stopwatch()
         t0 = time.perf_counter()
-        data = next(self._iterator)  # [N, T], or [W, N/W, T] from several workers
-        if data.batch_dims == 3:
-            data = data.reshape(-1, data.shape[-1])
+        with watch("collect"):
+            data = next(self._iterator)  # [N, T], or [W, N/W, T] from several workers
+            if data.batch_dims == 3:
+                data = data.reshape(-1, data.shape[-1])
         t_collect = time.perf_counter() - t0
         n, T = data.batch_size
-        nxt = data["next"]
-        self.episodes.update(nxt["reward"][..., 0], nxt["done"][..., 0], nxt["terminated"][..., 0])
-        metrics = self._batch_metrics(data)
+        with watch("bookkeeping"):
+            nxt = data["next"]
+            self.episodes.update(nxt["reward"][..., 0], nxt["done"][..., 0], nxt["terminated"][..., 0])
+            metrics = self._batch_metrics(data)
         t1 = time.perf_counter()
-        with torch.no_grad():
-            data = data.to(self.device)
+        with watch("gae"), torch.no_grad():
+            data = data.copy().to(self.device)  # new keys go into this copy, not into the collector's buffer
             data["next", "reward"] = data["next", "reward"] * self.ppo.reward_scale
             self.gae(data)
-        update = self._update(data.reshape(-1))
-        self._update_normalizers(data)
-        if self.workers > 1:
-            self.collector.update_policy_weights_()
+        update = self._update(data.reshape(-1), watch)
+        with watch("normalizers"):
+            self._update_normalizers(data)
+        if self.env is None:
+            with watch("weight_sync"):
+                self.collector.update_policy_weights_()
         t_update = time.perf_counter() - t1
         self.iterations += 1
         self.env_steps += n * T
         metrics.update(update)
         metrics.update(self.episodes.pop())
         metrics.update(self.curriculum_metrics())
+        metrics.update({f"time/{k}": v for k, v in watch.seconds.items()})
         metrics.update({"iteration": self.iterations, "env_steps": self.env_steps, "collect_s": t_collect,
                         "update_s": t_update, "steps_per_s": n * T / (t_collect + t_update),
                         "collect_steps_per_s": n * T / t_collect, "learning_rate": self.learning_rate})
@@ -238,43 +336,43 @@ class PPOTrainer:
         out["swing_fraction"] = float(swing.mean())
         return out
 
-    def _update(self, flat: TensorDictBase) -> dict[str, float]:
+    _LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "estimator_mse", "kl_approx", "clip_fraction",
+               "entropy")
+
+    def _update(self, flat: TensorDictBase, watch: Stopwatch | None = None) -> dict[str, float]:
+        """``epochs`` passes of ``minibatches`` clipped-PPO steps over the flat batch, in a fresh
+        random order each epoch."""
         ppo = self.ppo
+        watch = watch or Stopwatch()
         size = flat.shape[0]
         mb = size // ppo.minibatches
-        sums: dict[str, float] = {}
-        count = 0
-        # Only what the loss reads: indexing the whole batch (with its "next" half) would copy
-        # every observation twice per minibatch.
+        # Only what the loss reads: the "next" half would be copied with every shuffle.
         flat = flat.select(*self._loss_keys, strict=False)
+        stats = []
         for _ in range(ppo.epochs):
-            perm = torch.randperm(size, generator=self.generator)
+            perm = torch.randperm(size, generator=self.generator).to(self.device)
             for k in range(ppo.minibatches):
-                idx = perm[k * mb:(k + 1) * mb].to(self.device)
-                batch = flat[idx]
-                losses = self.loss(batch)
-                v_hat = self.actor_net.estimate_velocity(batch[ob.OBS_PROPRIO])
-                estimator = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
-                total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
-                    + ppo.estimator_coeff * estimator
+                with watch("minibatch"):
+                    # index_select copies whole rows: 2× faster than advanced indexing on the maps
+                    idx = perm[k * mb:(k + 1) * mb]
+                    batch = flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
+                with watch("loss"):
+                    losses = self.loss(batch)
+                    total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
+                        + losses["loss_estimator"]
                 # Sample estimate of KL(old ‖ current) on this minibatch, before its step.
-                kl = float(losses["kl_approx"].detach())
-                self.optimizer.zero_grad()
-                total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"],
-                                                           ppo.max_grad_norm)
-                self.optimizer.step()
-                self._adapt_lr(kl)
-                losses = losses.detach()
-                step = {"loss_objective": float(losses["loss_objective"]), "loss_critic": float(losses["loss_critic"]),
-                        "loss_entropy": float(losses["loss_entropy"]), "estimator_mse": float(estimator.detach()),
-                        "approx_kl": kl, "clip_fraction": float(losses.get("clip_fraction", torch.tensor(float("nan")))),
-                        "entropy": float(losses.get("entropy", torch.tensor(float("nan")))),
-                        "grad_norm": float(grad_norm)}
-                for key, v in step.items():
-                    sums[key] = sums.get(key, 0.0) + v
-                count += 1
-        out = {k: v / count for k, v in sums.items()}
+                kl = float(losses["kl_approx"])
+                with watch("backward"):
+                    self.optimizer.zero_grad(set_to_none=True)
+                    total.backward()
+                with watch("optimizer"):
+                    grad_norm = torch.nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm, foreach=True)
+                    self.optimizer.step()
+                    self._adapt_lr(kl)
+                stats.append(torch.stack([losses[key].detach().reshape(()) for key in self._LOGGED] + [grad_norm]))
+        mean = torch.stack(stats).mean(0).tolist()
+        out = dict(zip(self._LOGGED + ("grad_norm",), mean))
+        out["approx_kl"] = out.pop("kl_approx")
         with torch.no_grad():
             out["explained_variance"] = explained_variance(flat["state_value"].reshape(-1),
                                                            flat["value_target"].reshape(-1))
@@ -295,18 +393,18 @@ class PPOTrainer:
     @torch.no_grad()
     def _update_normalizers(self, data: TensorDictBase) -> None:
         a, c = self.actor_net, self.critic_net
-        obs = a.observation(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO], data[ob.OBS_MAPS])
-        a.normalizer.update(obs[..., :ob.VECTOR_DIM])
-        c.normalizer.update(c.vector(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO],
-                                     data[ob.CRITIC_STATE]))
+        command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
+        a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio))
+        c.normalizer.update(c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE]))
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: networks, optimiser, env and transform state,
         the collector's carried step, RNG states, counters (tensors and plain containers only).
 
-        With several workers the envs live in other processes: their state is not saved and a
-        resumed run restarts them (networks, optimiser and counters continue)."""
+        With several workers or asynchronous collection the envs live in other processes: their
+        state is not saved and a resumed run restarts them (networks, optimiser and counters
+        continue)."""
         env_part = {} if self.env is None else {"env": env_state_dict(self.env),
                                                 "carrier": self.collector._carrier.clone().to_dict()}
         return {**env_part,
