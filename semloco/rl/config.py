@@ -1,7 +1,7 @@
 """Training configuration: stages, presets and command-line overrides.
 
-A :class:`TrainConfig` is a frozen tree of dataclasses. Presets (``smoke``, ``cpu``, ``paper``)
-are functions returning one; ``--set a.b=value`` overrides rebuild it with
+A :class:`TrainConfig` is a frozen tree of dataclasses. Presets (``smoke``, ``cpu``, ``cpu-long``,
+``paper``) are functions returning one; ``--set a.b=value`` overrides rebuild it with
 :func:`dataclasses.replace` (never mutation), coercing ``value`` to the field's type.
 """
 
@@ -45,6 +45,9 @@ class StageConfig:
     """Command ranges of this stage (``CommandConfig.ranges``); None keeps the task's."""
     command_initial: tuple[tuple[float, float], ...] | None = None
     """Initial curriculum box of this stage (``CommandConfig.initial``); None keeps the task's."""
+    time_fraction: float | None = None
+    """Share of the run's ``TrainConfig.hours`` this stage gets, relative to the other active stages
+    (None: in proportion to ``max_minutes``)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,9 @@ class TrainConfig:
     """MuJoCo rollout threads (0: all cores)."""
     workers: int = 1
     """Collector processes (TorchRL ``MultiSyncCollector`` when > 1); they split ``num_envs``."""
+    async_collection: bool = False
+    """Collect in ``workers`` processes while the learner updates (TorchRL ``MultiAsyncCollector``);
+    each iteration then trains on one process's ``num_envs / workers`` envs, one update off-policy."""
     torch_threads: int = 0
     """Intra-op threads of torch for the networks (0: torch's default)."""
     task: TaskConfig = TaskConfig()
@@ -68,6 +74,12 @@ class TrainConfig:
     """One of :data:`semloco.rl.task.ABLATIONS`, or None for the full method."""
     checkpoint_every: int = 25
     """Iterations between checkpoints (one is also written at the end of every stage)."""
+    checkpoint_minutes: float = 5.0
+    """Also write ``latest.pt`` once this many wall-clock minutes passed since the last one (0: off)."""
+    hours: float | None = None
+    """Wall-clock budget of the whole run in hours, split over the active stages by their
+    ``time_fraction`` (time a stage leaves unused goes to the later ones); it replaces the stages'
+    ``max_minutes``. None: each stage runs for its ``max_minutes``."""
     probe_seconds: float = 10.0
     """At each stage's end, walk fresh envs at a fixed 0.4 m/s command for this long with the mean
     action and record the speed and falls (0 disables)."""
@@ -79,6 +91,12 @@ class TrainConfig:
             raise ValueError(f"ablation: {self.ablation!r} is not one of {ABLATIONS}")
         if self.num_envs < 1:
             raise ValueError("num_envs must be >= 1")
+        if self.hours is not None and not self.hours > 0:
+            raise ValueError(f"hours: must be > 0 (or None), got {self.hours}")
+        if not self.checkpoint_minutes >= 0:
+            raise ValueError(f"checkpoint_minutes: must be >= 0, got {self.checkpoint_minutes}")
+        if any(st.time_fraction is not None and not st.time_fraction > 0 for st in self.stages):
+            raise ValueError("stages: time_fraction must be > 0 (or None)")
 
     def stage_task(self, index: int) -> TaskConfig:
         """The task of stage ``index``, ablation applied."""
@@ -98,6 +116,18 @@ class TrainConfig:
         task = replace(self.task, env=env, density=st.density, command=command, seed=self.seed + 7 * index)
         return ablate(task, self.ablation) if self.ablation else task
 
+    def stage_budget_s(self, index: int, elapsed_before_s: float) -> float:
+        """Wall-clock seconds stage ``index`` may train, ``elapsed_before_s`` having gone to the
+        active stages before it: its ``max_minutes``, or with ``hours`` its share of what is left."""
+        st = self.stages[index]
+        if self.hours is None:
+            return 60.0 * st.max_minutes
+        rest = [i for i in self.active_stages() if i >= index]
+        weight = lambda i: (self.stages[i].time_fraction if self.stages[i].time_fraction is not None  # noqa: E731
+                            else self.stages[i].max_minutes)
+        left = max(0.0, 3600.0 * self.hours - elapsed_before_s)
+        return left * weight(index) / sum(weight(i) for i in rest)
+
     def active_stages(self) -> list[int]:
         """Indices of the stages this run trains (``no-virtual-stage`` skips the virtual ones)."""
         idx = list(range(len(self.stages)))
@@ -116,8 +146,8 @@ def _stages(minutes1: float, minutes2: float, steps1: int, steps2: int, converge
 
 
 def preset(name: str) -> TrainConfig:
-    """``smoke`` (about a minute on 2 cores), ``cpu`` (this kind of machine, about an hour) or
-    ``paper`` (4096 envs as in the paper)."""
+    """``smoke`` (about a minute on 2 cores), ``cpu`` (this kind of machine, about an hour),
+    ``cpu-long`` (the same, 3.5 hours) or ``paper`` (4096 envs as in the paper)."""
     if name == "smoke":
         return TrainConfig(
             preset="smoke", num_envs=64,
@@ -140,12 +170,19 @@ def preset(name: str) -> TrainConfig:
                                    map_channels=(4, 8), map_features=32),
             stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True),
         )
+    if name == "cpu-long":
+        # The cpu preset for the README's results: 3.5 h on 2 cores, a third in stage 1 as in the
+        # cpu preset (time, not env steps, ends the stages), a checkpoint every 5 minutes, meant to
+        # run in pieces of an hour or two (--stop-after-hours, then --resume).
+        cpu = preset("cpu")
+        return replace(cpu, preset="cpu-long", hours=3.5, checkpoint_minutes=5.0,
+                       stages=tuple(replace(st, max_env_steps=2_000_000_000) for st in cpu.stages))
     if name == "paper":
         return TrainConfig(preset="paper", num_envs=4096, stages=_stages(90.0, 210.0, 2_000_000_000, 2_000_000_000, True))
-    raise ValueError(f"unknown preset {name!r}; choose smoke, cpu or paper")
+    raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
-PRESETS = ("smoke", "cpu", "paper")
+PRESETS = ("smoke", "cpu", "cpu-long", "paper")
 
 
 def apply_overrides(config, overrides: list[str]):

@@ -5,9 +5,11 @@ fine-tunes the stage-1 weights among rigid, denser and more varied ones. Each st
 its env-step or wall-clock budget runs out (or, if configured, when the policy has converged).
 
 Writes into ``--out``: ``metrics.csv`` (one row per iteration), TensorBoard events (``tb/``),
-checkpoints (``latest.pt`` every ``checkpoint_every`` iterations, ``<stage>.pt`` at each stage's
-end; written atomically), ``learning_curves.png`` and ``summary.json``. ``--resume DIR/latest.pt``
-continues a killed run exactly (same parameters as an uninterrupted run of the same seed).
+checkpoints (``latest.pt`` every ``checkpoint_every`` iterations and every ``checkpoint_minutes``,
+``<stage>.pt`` at each stage's end; written atomically), ``learning_curves.png`` and
+``summary.json``. ``--resume DIR/latest.pt`` continues a killed run exactly (same parameters as an
+uninterrupted run of the same seed; ``metrics.csv`` drops the rows after the checkpoint, so the
+curves continue). ``--hours H`` gives the whole run a wall-clock budget split over the stages.
 
 Examples::
 
@@ -15,6 +17,8 @@ Examples::
     python -m semloco.rl.train --preset cpu --out runs/cpu --set stages.0.max_minutes=10
     python -m semloco.rl.train --preset cpu --ablation blind --out runs/blind
     python -m semloco.rl.train --resume runs/cpu/latest.pt
+    python -m semloco.rl.train --preset cpu-long --out runs/long --stop-after-hours 1.5   # then:
+    python -m semloco.rl.train --resume runs/long/latest.pt --stop-after-hours 2
 """
 
 from __future__ import annotations
@@ -73,14 +77,22 @@ def load_checkpoint(path: str | Path) -> dict:
 class MetricsLog:
     """metrics.csv (fixed header from the first row) and TensorBoard."""
 
-    def __init__(self, out: Path, resume: bool):
+    def __init__(self, out: Path, resume: bool, keep_rows: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = out / "metrics.csv"
         self.header: list[str] | None = None
         if resume and self.path.exists():
-            with open(self.path) as f:
-                self.header = next(csv.reader(f), None)
+            with open(self.path, newline="") as f:
+                rows = list(csv.reader(f))
+            self.header = rows[0] if rows else None
+            if keep_rows is not None and len(rows) > keep_rows + 1:
+                # Rows written after the checkpoint (a killed run) are trained again: drop them, so
+                # that the resumed curves continue without duplicated iterations.
+                tmp = self.path.with_name(self.path.name + ".tmp")
+                with open(tmp, "w", newline="") as f:
+                    csv.writer(f).writerows(rows[:keep_rows + 1])
+                os.replace(tmp, self.path)
         self.writer = SummaryWriter(str(out / "tb"))
 
     def write(self, row: dict) -> None:
@@ -105,17 +117,20 @@ def _fmt(v):
 
 
 def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides: list[str] = (),
-          progress: bool = True, max_iterations: int | None = None) -> dict:
+          progress: bool = True, max_iterations: int | None = None, stop_after_s: float | None = None) -> dict:
     """Run (or continue) the stages of ``cfg``; returns the summary.
 
-    ``max_iterations`` stops after that many iterations in total (for tests of resume).
+    ``max_iterations`` stops after that many iterations in total (for tests of resume);
+    ``stop_after_s`` stops once this call has trained that many seconds (a run in pieces). Both
+    leave ``latest.pt`` to continue from.
     """
     out.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
     device = resolve_device(cfg.device)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
-    log = MetricsLog(out, resume is not None)
+    log = MetricsLog(out, resume is not None, keep_rows=resume["total_iterations"] if resume else None)
     stages = cfg.active_stages()
     start_pos = 0 if resume is None else stages.index(resume["stage"])
     actor = critic = log_std = None
@@ -127,23 +142,35 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
     summary["versions"] = versions
     total_iters = resume["total_iterations"] if resume else 0
     steps_before = resume["steps_before_stage"] if resume else 0
+    elapsed_before = _elapsed_before(resume) if resume else 0.0  # training seconds of the finished stages
     for pos in range(start_pos, len(stages)):
         si = stages[pos]
         st = cfg.stages[si]
         task = cfg.stage_task(si)
         trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic,
-                             log_std=log_std, workers=cfg.workers)
+                             log_std=log_std, workers=cfg.workers, async_collection=cfg.async_collection)
         elapsed = 0.0
         if resume is not None and pos == start_pos:
             trainer.load_state_dict(resume["trainer"])
             elapsed = resume["stage_elapsed_s"]
+        budget = cfg.stage_budget_s(si, elapsed_before)
+        last_save = time.monotonic()
+
+        def save(path):
+            nonlocal last_save
+            _checkpoint(path, cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before,
+                        elapsed_before)
+            last_save = time.monotonic()
+
         bar = tqdm(total=st.max_env_steps, initial=trainer.env_steps, unit="step", unit_scale=True,
-                   desc=f"stage {st.name}", disable=not progress, dynamic_ncols=True)
+                   desc=f"stage {pos + 1}/{len(stages)} {st.name}", disable=not progress, dynamic_ncols=True)
         good = 0
         last = {}
         interrupted = False
-        while trainer.env_steps < st.max_env_steps and elapsed < 60 * st.max_minutes:
-            if max_iterations is not None and total_iters >= max_iterations:
+        sps = None
+        while trainer.env_steps < st.max_env_steps and elapsed < budget:
+            if (max_iterations is not None and total_iters >= max_iterations) or \
+                    (stop_after_s is not None and time.monotonic() - started >= stop_after_s):
                 interrupted = True
                 break
             t = time.perf_counter()
@@ -154,9 +181,12 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
             log.write(row)
             last = row
             bar.update(trainer.frames_per_batch)
+            sps = m["steps_per_s"] if sps is None else 0.9 * sps + 0.1 * m["steps_per_s"]
+            eta = run_eta_s(cfg, stages[pos:], trainer.env_steps, elapsed, elapsed_before, sps)
             bar.set_postfix({"sps": f"{m['steps_per_s']:.0f}", "R": f"{m['reward']:.3f}",
                              "vx": f"{m['forward_velocity']:.2f}/{m['command_vx']:.2f}",
-                             "falls": f"{m.get('fall_rate', float('nan')):.2f}"}, refresh=False)
+                             "falls": f"{m.get('fall_rate', float('nan')):.2f}",
+                             "run ETA": tqdm.format_interval(eta)}, refresh=False)
             if st.stop_when_converged:
                 ok = (m["forward_velocity"] >= st.converged_velocity_ratio * m["command_vx"]
                       and m.get("fall_rate", 1.0) <= st.converged_fall_rate
@@ -164,11 +194,12 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
                 good = good + 1 if ok else 0
                 if good >= 10:
                     break
-            if trainer.iterations % cfg.checkpoint_every == 0:
-                _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+            if trainer.iterations % cfg.checkpoint_every == 0 or \
+                    (cfg.checkpoint_minutes and time.monotonic() - last_save >= 60 * cfg.checkpoint_minutes):
+                save(out / "latest.pt")
         bar.close()
-        if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
-            _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+        if interrupted:  # stopped mid-stage (tests of resume, a piece of a run): leave a checkpoint
+            save(out / "latest.pt")
             trainer.close()
             log.close()
             return summary
@@ -179,13 +210,14 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
             "iterations": trainer.iterations, "env_steps": trainer.env_steps, "wall_s": round(elapsed, 1),
             "forward_velocity": last.get("forward_velocity"), "command_vx": last.get("command_vx"),
             "fall_rate": last.get("fall_rate"), "episode_return": last.get("episode_return"),
-            "steps_per_s": last.get("steps_per_s"),
+            "steps_per_s": last.get("steps_per_s"), "budget_s": round(budget, 1),
         }
-        _checkpoint(out / f"{st.name}.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
-        _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+        save(out / f"{st.name}.pt")
+        save(out / "latest.pt")
         actor, critic = trainer.actor_net, trainer.critic_net
         log_std = trainer.log_std_param.detach().clone()
         steps_before += trainer.env_steps
+        elapsed_before += elapsed
         trainer.close()
         resume = None
     log.close()
@@ -199,13 +231,35 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
     return summary
 
 
-def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_iters, steps_before):
+def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_iters, steps_before, elapsed_before):
     save_checkpoint(path, {
         "format": CHECKPOINT_FORMAT, "preset": cfg.preset, "overrides": list(overrides),
         "ablation": cfg.ablation, "seed": cfg.seed, "stage": stage, "stage_elapsed_s": elapsed,
-        "total_iterations": total_iters, "steps_before_stage": steps_before,
+        "total_iterations": total_iters, "steps_before_stage": steps_before, "elapsed_before_stage_s": elapsed_before,
         "summary": json.loads(json.dumps(summary)), "trainer": trainer.state_dict(),
     })
+
+
+def _elapsed_before(ck: dict) -> float:
+    """Training seconds of the stages a checkpoint's run had finished (older checkpoints: from its summary)."""
+    if "elapsed_before_stage_s" in ck:
+        return float(ck["elapsed_before_stage_s"])
+    return float(sum(s.get("wall_s", 0.0) for s in ck["summary"].get("stages", {}).values()))
+
+
+def run_eta_s(cfg: TrainConfig, stages: list[int], env_steps: int, elapsed: float, elapsed_before: float,
+              steps_per_s: float) -> float:
+    """Seconds the run still needs at ``steps_per_s``: the rest of the current stage ``stages[0]``
+    (``env_steps`` done, ``elapsed`` s trained) and then every later stage, each ending at its step
+    or time budget, whichever comes first (a stage that converges early ends sooner)."""
+    if not steps_per_s > 0:
+        return float("nan")
+    first = cfg.stages[stages[0]]
+    t = elapsed_before + elapsed + max(0.0, min(cfg.stage_budget_s(stages[0], elapsed_before) - elapsed,
+                                                 (first.max_env_steps - env_steps) / steps_per_s))
+    for i in stages[1:]:
+        t += min(cfg.stage_budget_s(i, t), cfg.stages[i].max_env_steps / steps_per_s)
+    return t - elapsed_before - elapsed
 
 
 def slim_checkpoint(source: str | Path, target: str | Path) -> Path:
@@ -242,6 +296,12 @@ def main(argv=None):
                    help="override a config field, e.g. ppo.learning_rate=3e-4 or stages.0.max_minutes=5")
     p.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint (its config is reused)")
     p.add_argument("--workers", type=int, default=None, help="collector processes (splits --set num_envs)")
+    p.add_argument("--async", dest="async_collection", action="store_true",
+                   help="collector processes collect the next batch while the learner updates")
+    p.add_argument("--hours", type=float, default=None,
+                   help="wall-clock budget of the whole run, split over the stages (replaces their max_minutes)")
+    p.add_argument("--stop-after-hours", type=float, default=None, metavar="H",
+                   help="end this invocation after H hours of training with latest.pt (continue with --resume)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--slim", nargs=2, metavar=("CHECKPOINT", "OUT"), default=None,
                    help="write a weights-only copy of a checkpoint (for evaluation/export) and exit")
@@ -260,10 +320,15 @@ def main(argv=None):
         out = a.out or a.resume.parent
         overrides = resume["overrides"]
     else:
-        overrides = a.overrides + ([f"workers={a.workers}"] if a.workers else [])
+        overrides = a.overrides + ([f"workers={a.workers}"] if a.workers else []) \
+            + (["async_collection=true"] if a.async_collection else []) + ([f"hours={a.hours}"] if a.hours else [])
         cfg = build_config(a.preset, overrides, a.ablation, a.seed)
         out = a.out or Path("runs") / a.preset
-    summary = train(cfg, out, resume=resume, overrides=overrides, progress=not a.no_progress)
+    stop = 3600 * a.stop_after_hours if a.stop_after_hours else None
+    summary = train(cfg, out, resume=resume, overrides=overrides, progress=not a.no_progress, stop_after_s=stop)
+    if len(summary["stages"]) < len(cfg.active_stages()):
+        print(f"stopped after {a.stop_after_hours} h; continue with --resume {out / 'latest.pt'}")
+        return
     print_summary(summary)
     print(f"outputs in {out}/ (metrics.csv, tb/, *.pt, learning_curves.png, summary.json)")
 
