@@ -1,28 +1,47 @@
 """Training throughput: collected policy-steps/s and PPO update time, beside the bare env.
 
-    python benchmarks/train_throughput.py [--num-envs 256] [--preset cpu] [--iterations 4]
+    python benchmarks/train_throughput.py                     # N = 256, cpu preset, its 1 torch thread
+    python benchmarks/train_throughput.py --networks paper    # the paper's network sizes
+    python benchmarks/train_throughput.py --profile           # per-part timings, before / after issue 13
+    python benchmarks/train_throughput.py --collectors 1      # in-process vs collector processes, sync vs async
 
 Prints, measured in this run on the same machine:
 
 * bare ``Go2Env`` steps/s (zero-action stepping of the same env config, no transforms);
 * the full task env (all transforms) stepped by hand with a zero policy;
 * the TorchRL collector with the real policy network (what training collects);
-* one PPO update (epochs × minibatches) of a batch;
+* training: collect + PPO update (epochs × minibatches) of each batch;
 
 and the ratios of each to the bare env, so the cost of every layer shows.
+
+``--profile`` runs the trainer as it was before issue 13 (:class:`LegacyTrainer`, kept here as the
+baseline) and the current one alternately, iteration by iteration, on envs of the same config, and
+prints the seconds of each part of an iteration (collect: env steps, policy, collector; GAE; the
+update's minibatch copies, loss forward, backward, optimiser; normalisers), then each network's
+forward and forward + backward on one minibatch of real data, old and new code side by side.
+
+``--collectors W`` compares the in-process collector with ``W`` collector processes, synchronous
+(TorchRL's ``MultiSyncCollector``) and asynchronous (``MultiAsyncCollector``: collection of the
+next batch runs while the learner updates), in the order sync, processes, async, sync.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
+from dataclasses import replace
 
 import torch
+from torch import nn
 
 from _common import machine, stepping_action
 from semloco.envs import Go2Env
+from semloco.geometry import MAP_SHAPE
+from semloco.rl import observation as ob
 from semloco.rl.config import apply_overrides, preset
-from semloco.rl.ppo import PPOTrainer
+from semloco.rl.networks import ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor, make_critic
+from semloco.rl.ppo import PPOTrainer, Stopwatch, _unique
 from semloco.rl.task import make_env
 
 
@@ -34,21 +53,353 @@ def rate(fn, steps: int, n: int) -> float:
     return n * steps / (time.perf_counter() - t)
 
 
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if xs else float("nan")
+
+
+# ---------------------------------------------------------------------- the trainer before issue 13
+def _legacy_encode(encoder, maps):
+    batch = maps.shape[:-3]
+    return encoder.head(encoder.conv(maps.reshape(-1, 2, *MAP_SHAPE))).reshape(*batch, -1)
+
+
+class _LegacyActor(nn.Module):
+    """The actor's forward before issue 13: O_t assembled with its maps, the maps sliced back out of
+    it, v̂ computed and detached (the loss ran the estimator again), PyTorch's own conv backward."""
+
+    def __init__(self, actor: Actor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, command, behaviour, proprio, maps):
+        a = self.actor
+        obs = a.observation(command, behaviour, proprio, maps)
+        vector = a.normalizer(obs[..., :ob.VECTOR_DIM])
+        m = obs[..., ob.VECTOR_DIM:].reshape(*obs.shape[:-1], 2, *MAP_SHAPE)
+        return a.mlp(torch.cat([vector, _legacy_encode(a.encoder, m)], -1)), obs[..., ob.PROPRIO_SLICES["lin_vel_estimate"]]
+
+
+class _LegacyCritic(nn.Module):
+    def __init__(self, critic: Critic):
+        super().__init__()
+        self.critic = critic
+
+    def forward(self, command, behaviour, proprio, critic_state, critic_maps):
+        c = self.critic
+        x = c.normalizer(c.vector(command, behaviour, proprio, critic_state))
+        return c.mlp(torch.cat([x, _legacy_encode(c.encoder, critic_maps)], -1))
+
+
+class LegacyTrainer(PPOTrainer):
+    """:class:`PPOTrainer` as it was before issue 13 (same networks and hyper-parameters): TorchRL's GAE
+    over the root and next halves, functional ``ClipPPOLoss`` plus a second estimator pass, a copy
+    per minibatch, for-loop Adam, normalisers fed the whole O_t, a collector that clones its batch."""
+
+    def __init__(self, task, ppo, networks):
+        from torchrl.collectors import Collector
+        from torchrl.envs.utils import ExplorationType
+        from torchrl.objectives import ClipPPOLoss
+        from torchrl.objectives.value import GAE
+
+        from semloco.rl.ppo import EpisodeTracker
+
+        self.task, self.ppo, self.device = task, ppo, torch.device("cpu")
+        self.num_envs, self.workers, self.async_collection = task.env.num_envs, 1, False
+        self.actor_net, self.critic_net = Actor(networks), Critic(networks)
+        self.policy = make_actor(_LegacyActor(self.actor_net), init_log_std=networks.init_log_std)
+        self.value = make_critic(_LegacyCritic(self.critic_net))
+        self.loss = ClipPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
+                                critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
+                                clip_value=ppo.clip_value)
+        self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=self.value, average_gae=False)
+        self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
+        self.optimizer = torch.optim.Adam(self._params, lr=ppo.learning_rate)
+        self.learning_rate = ppo.learning_rate
+        self.frames_per_batch = self.num_envs * ppo.steps_per_env
+        self.env = make_env(task)
+        self.collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
+                                   policy_device="cpu", env_device="cpu", storing_device="cpu",
+                                   auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
+        self._iterator = iter(self.collector)
+        self._loss_keys = tuple(dict.fromkeys(
+            list(ACTOR_IN_KEYS) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+                                                          "sample_log_prob", "advantage", "value_target",
+                                                          "state_value", "loc", "scale"]))
+        self.generator = torch.Generator().manual_seed(task.seed + 17)
+        self.episodes = EpisodeTracker(self.num_envs)
+        self.iterations = self.env_steps = 0
+
+    def _update(self, flat, watch=None):
+        ppo, watch = self.ppo, watch or Stopwatch()
+        size = flat.shape[0]
+        mb = size // ppo.minibatches
+        sums, count = {}, 0
+        flat = flat.select(*self._loss_keys, strict=False)
+        for _ in range(ppo.epochs):
+            perm = torch.randperm(size, generator=self.generator)
+            for k in range(ppo.minibatches):
+                with watch("minibatch"):
+                    batch = flat[perm[k * mb:(k + 1) * mb]]
+                with watch("loss"):
+                    losses = self.loss(batch)
+                    v_hat = self.actor_net.estimate_velocity(batch[ob.OBS_PROPRIO])
+                    estimator = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
+                    total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
+                        + ppo.estimator_coeff * estimator
+                kl = float(losses["kl_approx"].detach())
+                with watch("backward"):
+                    self.optimizer.zero_grad()
+                    total.backward()
+                with watch("optimizer"):
+                    grad_norm = torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"],
+                                                               ppo.max_grad_norm)
+                    self.optimizer.step()
+                    self._adapt_lr(kl)
+                with watch("bookkeeping"):
+                    losses = losses.detach()
+                    step = {"loss_objective": float(losses["loss_objective"]), "loss_critic": float(losses["loss_critic"]),
+                            "approx_kl": kl, "estimator_mse": float(estimator.detach()),
+                            "clip_fraction": float(losses["clip_fraction"]), "grad_norm": float(grad_norm)}
+                    for key, v in step.items():
+                        sums[key] = sums.get(key, 0.0) + v
+                    count += 1
+        return {k: v / count for k, v in sums.items()}
+
+    @torch.no_grad()
+    def _update_normalizers(self, data):
+        a, c = self.actor_net, self.critic_net
+        obs = a.observation(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO], data[ob.OBS_MAPS])
+        a.normalizer.update(obs[..., :ob.VECTOR_DIM])
+        c.normalizer.update(c.vector(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO],
+                                     data[ob.CRITIC_STATE]))
+
+
+# ---------------------------------------------------------------------- instrumentation
+class CollectTimer:
+    """Seconds spent in the env's steps and the policy's forward passes inside the collector."""
+
+    def __init__(self, trainer: PPOTrainer):
+        self.env_s = self.policy_s = 0.0
+        env = trainer.env
+        step = env.step_and_maybe_reset
+
+        def timed_step(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return step(*args, **kwargs)
+            finally:
+                self.env_s += time.perf_counter() - t
+
+        env.step_and_maybe_reset = timed_step
+        self._t = 0.0
+        trainer.policy.register_forward_pre_hook(lambda *_: setattr(self, "_t", time.perf_counter()))
+        trainer.policy.register_forward_hook(lambda *_: setattr(self, "policy_s", self.policy_s + time.perf_counter() - self._t))
+
+    def pop(self) -> tuple[float, float]:
+        out = (self.env_s, self.policy_s)
+        self.env_s = self.policy_s = 0.0
+        return out
+
+
+PARTS = (("collect", "collect (all)"), ("collect/env", "  env steps (all transforms)"),
+         ("collect/policy", "  policy forward"), ("collect/collector", "  collector (carrier, stacking, copies)"),
+         ("bookkeeping", "episode stats, batch metrics"), ("gae", "GAE (critic passes + recursion)"),
+         ("minibatch", "minibatch copies"), ("loss", "loss forward (all networks)"), ("backward", "backward"),
+         ("optimizer", "grad clip + Adam step"), ("normalizers", "normalisers"), ("update", "update (GAE … normalisers)"),
+         ("iteration", "iteration"))
+
+
+def profile_iterations(trainers: dict, iterations: int) -> dict[str, dict[str, float]]:
+    """Median seconds of each part per iteration, the trainers run alternately."""
+    timers = {name: CollectTimer(t) for name, t in trainers.items()}
+    rows = {name: [] for name in trainers}
+    for i in range(iterations + 1):
+        for name, tr in trainers.items():
+            m = tr.iteration()
+            env_s, policy_s = timers[name].pop()
+            if i == 0:  # warm-up (first collection includes start-up)
+                continue
+            parts = {k[len("time/"):]: v for k, v in m.items() if k.startswith("time/")}
+            parts["collect/env"], parts["collect/policy"] = env_s, policy_s
+            parts["collect/collector"] = parts["collect"] - env_s - policy_s
+            parts["update"] = m["update_s"]
+            parts["iteration"] = m["collect_s"] + m["update_s"]
+            rows[name].append(parts)
+    return {name: {k: median([r.get(k, 0.0) for r in rs]) for k, _ in PARTS} for name, rs in rows.items()}
+
+
+def _time(fn, reps: int) -> float:
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return median(ts)
+
+
+def network_rows(new: PPOTrainer, batch, reps: int) -> list[tuple[str, float, float, float, float]]:
+    """``(part, old fwd, old fwd+bwd, new fwd, new fwd+bwd)`` seconds on one minibatch, old and new
+    code of each part timed alternately on the same modules and data."""
+    a, c = new.actor_net, new.critic_net
+    cmd, beh, pro, maps = (batch[k] for k in (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS))
+    cs, cmaps = batch[ob.CRITIC_STATE], batch[ob.CRITIC_MAPS]
+    legacy_actor, legacy_critic = _LegacyActor(a), _LegacyCritic(c)
+    v_hat = a.estimate_velocity(pro).detach()
+    actor_vec = torch.cat([a.normalizer(a.vector(cmd, beh, v_hat, pro)), a.encoder(maps).detach()], -1)
+    critic_vec = torch.cat([c.normalizer(c.vector(cmd, beh, pro, cs)), c.encoder(cmaps).detach()], -1)
+
+    def first(y):
+        return y[0] if isinstance(y, tuple) else y
+
+    parts = [
+        ("velocity estimator", lambda: a.estimate_velocity(pro), lambda: a.estimate_velocity(pro)),
+        ("actor map CNN", lambda: _legacy_encode(a.encoder, maps), lambda: a.encoder(maps)),
+        ("actor MLP", lambda: a.mlp(actor_vec), lambda: a.mlp(actor_vec)),
+        ("critic map CNN", lambda: _legacy_encode(c.encoder, cmaps), lambda: c.encoder(cmaps)),
+        ("critic MLP", lambda: c.mlp(critic_vec), lambda: c.mlp(critic_vec)),
+        # the old loss ran the estimator a second time, for its regression loss
+        ("whole actor (+ estimator loss pass)",
+         lambda: (first(legacy_actor(cmd, beh, pro, maps)), a.estimate_velocity(pro)),
+         lambda: a(cmd, beh, pro, maps)),
+        ("whole critic", lambda: legacy_critic(cmd, beh, pro, cs, cmaps), lambda: c(cmd, beh, pro, cs, cmaps)),
+    ]
+    out = []
+    for name, old, new_fn in parts:
+        def fwd(f):
+            def run():
+                with torch.no_grad():
+                    f()
+            return run
+
+        def fb(f):
+            def run():
+                y = f()
+                ys = y if isinstance(y, tuple) else (y,)
+                sum(first(t).sum() for t in ys).backward()
+            return run
+
+        times = [[], [], [], []]
+        for _ in range(3):
+            for j, fn in enumerate((fwd(old), fb(old), fwd(new_fn), fb(new_fn))):
+                times[j].append(_time(fn, reps))
+        out.append((name, *map(median, times)))
+    for p in new._params:
+        p.grad = None
+    return out
+
+
+def optimizer_rows(new: PPOTrainer, reps: int) -> list[tuple[str, float]]:
+    """Seconds of one Adam step (and the grad-norm clip) in each implementation, same parameters."""
+    params = [p.detach().clone().requires_grad_() for p in new._params]
+    for p in params:
+        p.grad = torch.randn_like(p)
+    rows = []
+    for name, kw in (("Adam, for-loop (before)", {"foreach": False}), ("Adam, foreach", {"foreach": True}),
+                     ("Adam, fused", {"fused": True})):
+        opt = torch.optim.Adam(params, lr=1e-4, **kw)
+        rows.append((name, _time(opt.step, reps)))
+    rows.append(("grad-norm clip, for-loop", _time(lambda: torch.nn.utils.clip_grad_norm_(params, 1e9, foreach=False), reps)))
+    rows.append(("grad-norm clip, foreach", _time(lambda: torch.nn.utils.clip_grad_norm_(params, 1e9, foreach=True), reps)))
+    return rows
+
+
+def run_profile(task, cfg, a) -> None:
+    trainers = {"before": LegacyTrainer(task, cfg.ppo, cfg.networks), "after": PPOTrainer(task, cfg.ppo, cfg.networks)}
+    parts = profile_iterations(trainers, a.iterations)
+    batch_n = cfg.num_envs * cfg.ppo.steps_per_env
+    print(f"\nper iteration of {batch_n} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches), "
+          f"median of {a.iterations}, the two trainers alternating:")
+    print(f"{'part':<40} {'before s':>9} {'after s':>9} {'after/before':>12}")
+    for key, label in PARTS:
+        b, f = parts["before"][key], parts["after"][key]
+        print(f"{label:<40} {b:>9.3f} {f:>9.3f} {f / b if b > 0 else float('nan'):>12.2f}")
+    for name, tr in trainers.items():
+        p = parts[name]
+        print(f"{name}: training {batch_n / p['iteration']:.0f} steps/s, collection {batch_n / p['collect']:.0f} steps/s")
+
+    new = trainers["after"]
+    data = next(new._iterator)  # one more batch, advantages for a real minibatch
+    data = data.copy()
+    data["next", "reward"] = data["next", "reward"] * cfg.ppo.reward_scale
+    new.gae(data)
+    mb = batch_n // cfg.ppo.minibatches
+    flat = data.reshape(-1).select(*new._loss_keys, strict=False)
+    batch = flat[torch.randperm(flat.shape[0])[:mb]]
+    rows = network_rows(new, batch, a.reps)
+    print(f"\nnetworks on one minibatch of {mb} (ms; median of 3 × {a.reps}, old and new code alternating):")
+    print(f"{'part':<38} {'old fwd':>8} {'old f+b':>8} {'new fwd':>8} {'new f+b':>8}")
+    for name, *t in rows:
+        print(f"{name:<38} " + " ".join(f"{1e3 * x:>8.2f}" for x in t))
+    print(f"\noptimiser on the {sum(p.numel() for p in new._params):,} parameters (ms per call):")
+    for name, t in optimizer_rows(new, a.reps):
+        print(f"{name:<38} {1e3 * t:>8.3f}")
+    # the loss's own overhead: functional (parameters swapped in per call) vs not
+    from torchrl.objectives import ClipPPOLoss
+    loss_f = ClipPPOLoss(new.policy, new.value, clip_epsilon=0.2, entropy_coeff=0.0, critic_coeff=1.0,
+                         loss_critic_type="l2", clip_value=0.2)
+    t_func, t_plain = [], []
+    for _ in range(3):
+        t_func.append(_time(lambda: loss_f(batch), a.reps))
+        t_plain.append(_time(lambda: new.loss(batch), a.reps))
+    print(f"loss forward, ClipPPOLoss functional (before) {1e3 * median(t_func):.1f} ms, "
+          f"SemLocoPPOLoss functional=False {1e3 * median(t_plain):.1f} ms (incl. the networks)")
+    for tr in trainers.values():
+        tr.close()
+
+
+# ---------------------------------------------------------------------- collectors
+def run_collectors(task, cfg, a, r_bare) -> None:
+    batch_n = cfg.num_envs * cfg.ppo.steps_per_env
+    kinds = [("in-process collector", 1, False), (f"{a.collectors} process(es), sync", a.collectors, False),
+             (f"{a.collectors} process(es), async", a.collectors, True), ("in-process collector (again)", 1, False)]
+    print(f"\ncollectors (training steps/s; median of {a.iterations} iterations after 2 warm-up; each kind in turn):")
+    print(f"{'collector':<34} {'train steps/s':>13} {'÷ bare env':>10} {'wait s':>7} {'update s':>8}")
+    for label, workers, is_async in kinds:
+        tr = PPOTrainer(task, cfg.ppo, cfg.networks, workers=workers, async_collection=is_async)
+        rates, waits, updates = [], [], []
+        for i in range(a.iterations + 2):
+            m = tr.iteration()
+            if i >= 2:
+                rates.append(m["steps_per_s"])
+                waits.append(m["collect_s"])
+                updates.append(m["update_s"])
+        tr.close()
+        r = median(rates)
+        print(f"{label:<34} {r:>13.0f} {r / r_bare:>10.2f} {median(waits):>7.2f} {median(updates):>8.2f}")
+    print(f"(async: each iteration trains on one process's batch of {batch_n // a.collectors} steps; "
+          f"'wait s' is the learner's wait for it)")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--preset", default="cpu")
+    p.add_argument("--networks", choices=("preset", "paper"), default="preset",
+                   help="the preset's network sizes or the paper's ([512, 256, 128] MLPs, (8, 16) CNN, 64 features)")
     p.add_argument("--stage", type=int, default=0, help="0: virtual obstacles, 1: rigid")
-    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--reps", type=int, default=5, help="repetitions of each network timing (--profile)")
+    p.add_argument("--profile", action="store_true", help="per-part timings, the trainer before and after issue 13")
+    p.add_argument("--collectors", type=int, default=0, metavar="W",
+                   help="also compare in-process, W sync and W async collector processes")
+    p.add_argument("--torch-threads", type=int, default=None, help="default: the preset's (cpu: 1)")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     cfg = apply_overrides(preset(a.preset), [f"num_envs={a.num_envs}"] + a.overrides)
+    if a.networks == "paper":
+        cfg = replace(cfg, networks=NetworkConfig())
+    threads = a.torch_threads if a.torch_threads is not None else cfg.torch_threads
+    if threads:
+        torch.set_num_threads(threads)
     task = cfg.stage_task(a.stage)
     n = a.num_envs
     print(f"machine: {machine()}")
     print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {n}, density {task.env.density}, "
-          f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden}")
+          f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} {cfg.networks.map_channels}, "
+          f"load average {_loadavg()}")
 
     bare = Go2Env(task.env)
     td = bare.reset()
@@ -61,7 +412,6 @@ def main():
         td = bare.step_mdp(bare.step(td))
 
     r_bare = rate(bare_step, a.steps, n)
-    bare.close()
 
     env = make_env(task)
     etd = env.reset()
@@ -77,22 +427,37 @@ def main():
 
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
     collect, update = [], []
-    for _ in range(a.iterations):
+    for i in range(a.iterations + 1):
         m = trainer.iteration()
-        collect.append(m["collect_steps_per_s"])
-        update.append(m["update_s"])
+        if i > 0:
+            collect.append(m["collect_steps_per_s"])
+            update.append(m["update_s"])
     trainer.close()
-    r_collect = sorted(collect)[len(collect) // 2]
-    t_update = sorted(update)[len(update) // 2]
+    r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
+    bare.close()
+    r_ref = math.sqrt(r_bare * r_bare_end)
+    r_collect, t_update = median(collect), median(update)
     batch = n * cfg.ppo.steps_per_env
     r_train = batch / (batch / r_collect + t_update)
     print(f"{'layer':<34} {'steps/s':>10} {'÷ bare env':>10}")
-    print(f"{'bare Go2Env':<34} {r_bare:>10.0f} {1.0:>10.2f}")
-    print(f"{'task env (all transforms)':<34} {r_task:>10.0f} {r_task / r_bare:>10.2f}")
-    print(f"{'collector + policy network':<34} {r_collect:>10.0f} {r_collect / r_bare:>10.2f}")
-    print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_bare:>10.2f}")
+    print(f"{'bare Go2Env (before, after)':<34} {r_bare:>5.0f},{r_bare_end:>5.0f} {1.0:>10.2f}")
+    print(f"{'task env (all transforms)':<34} {r_task:>10.0f} {r_task / r_ref:>10.2f}")
+    print(f"{'collector + policy network':<34} {r_collect:>10.0f} {r_collect / r_ref:>10.2f}")
+    print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
-          f"{t_update:.2f} s")
+          f"{t_update:.2f} s; {torch.get_num_threads()} torch thread(s); load average {_loadavg()}")
+    if a.profile:
+        run_profile(task, cfg, a)
+    if a.collectors:
+        run_collectors(task, cfg, a, r_ref)
+
+
+def _loadavg() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "n/a"
 
 
 if __name__ == "__main__":
