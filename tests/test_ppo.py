@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from semloco.rl import observation as ob
 from semloco.rl.networks import EmpiricalNormalizer
 from semloco.rl.ppo import PPOConfig, explained_variance, make_advantage
 
@@ -112,3 +113,94 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     out = loss(sample)
     assert float(out["mean_ratio"]) == pytest.approx(1.0, abs=1e-6)
     assert float(out["clip_fraction"]) == 0.0
+
+
+def _tiny_trainer(**kw):
+    from semloco.rl.ppo import PPOTrainer
+    from semloco.rl.train import build_config
+
+    over = ["num_envs=6", "ppo.steps_per_env=8", "ppo.epochs=2", "ppo.minibatches=3", "task.env.episode_length_s=0.1"]
+    cfg = build_config("smoke", over, None, 0)
+    return PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, **kw), cfg
+
+
+def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data():
+    """The shifted values (next state = the following root state unless the episode ended) equal
+    TorchRL's GAE evaluating the critic on every root and next state, time-outs included."""
+    from torchrl.objectives.value import GAE
+
+    trainer, cfg = _tiny_trainer()
+    try:
+        data = next(trainer._iterator).copy()
+        assert data["next", "truncated"][:, :-1].any()  # 5-step episodes: resets inside the batch
+        ref = data.clone()
+        trainer.gae(data)
+        with torch.no_grad():
+            GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.lmbda, value_network=trainer.value, average_gae=False)(ref)
+        for key in ("state_value", ("next", "state_value"), "advantage", "value_target"):
+            assert torch.allclose(data[key], ref[key], atol=1e-6), key
+    finally:
+        trainer.close()
+
+
+def test_update_equals_the_plain_ppo_step_it_replaced():
+    """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
+    gradients, a non-functional loss) moves the parameters as the plain implementation does:
+    ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam."""
+    import copy
+
+    from torchrl.objectives import ClipPPOLoss
+
+    trainer, cfg = _tiny_trainer()
+    ppo = cfg.ppo
+    try:
+        data = next(trainer._iterator).copy()
+        data["next", "reward"] = data["next", "reward"] * ppo.reward_scale
+        trainer.gae(data)
+        flat = data.reshape(-1).select(*trainer._loss_keys, strict=False).clone()
+        # the reference's networks: one deepcopy keeps the actor shared between policy and loss
+        policy, value, actor = copy.deepcopy((trainer.policy, trainer.value, trainer.actor_net))
+        generator = torch.Generator().manual_seed(0)
+        generator.set_state(trainer.generator.get_state())
+    finally:
+        trainer.close()
+    params = _unique_params(list(policy.parameters()) + list(value.parameters()))
+    opt = torch.optim.Adam(params, lr=ppo.learning_rate)
+    loss = ClipPPOLoss(policy, value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
+                       critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
+                       clip_value=ppo.clip_value)
+    size = flat.shape[0]
+    mb = size // ppo.minibatches
+    lr = ppo.learning_rate
+    for _ in range(ppo.epochs):
+        perm = torch.randperm(size, generator=generator)
+        for k in range(ppo.minibatches):
+            batch = flat[perm[k * mb:(k + 1) * mb]]
+            out = loss(batch)
+            v_hat = actor.estimate_velocity(batch[ob.OBS_PROPRIO])
+            est = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
+            total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + ppo.estimator_coeff * est
+            kl = float(out["kl_approx"])
+            opt.zero_grad()
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(params, ppo.max_grad_norm)
+            opt.step()
+            lr = max(ppo.lr_bounds[0], lr / 1.5) if kl > 2 * ppo.desired_kl else \
+                min(ppo.lr_bounds[1], lr * 1.5) if kl < 0.5 * ppo.desired_kl else lr
+            for g in opt.param_groups:
+                g["lr"] = lr
+    metrics = trainer._update(flat)
+    assert trainer.learning_rate == pytest.approx(lr)
+    for a, b in zip(trainer._params, params):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
+    for key in ("approx_kl", "clip_fraction", "explained_variance", "estimator_mse", "grad_norm", "entropy"):
+        assert math.isfinite(metrics[key]), key
+
+
+def _unique_params(params):
+    seen, out = set(), []
+    for p in params:
+        if id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out

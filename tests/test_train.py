@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 
@@ -98,3 +99,99 @@ def test_two_collector_processes(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert summary["stages"]["virtual"]["env_steps"] == 128 and len(rows) == 6
     assert int(rows[0]["env_steps"]) == 8 * 4
+
+
+def test_sigkilled_run_with_an_hours_budget_resumes_as_if_uninterrupted(tmp_path):
+    """A run killed with SIGKILL between checkpoints and resumed: the same parameters as an
+    uninterrupted run, and one metrics.csv without duplicated or missing iterations."""
+    import os
+    import signal
+    import time
+
+    over = TINY + ["stages.0.max_env_steps=1280", "checkpoint_every=4", "hours=1.0"]
+    cfg = build_config("smoke", over, None, 3)
+    train(cfg, tmp_path / "a", overrides=over, progress=False)
+    b = tmp_path / "b"
+    b.mkdir()
+    cmd = [sys.executable, "-m", "semloco.rl.train", "--preset", "smoke", "--seed", "3", "--out", str(b), "--no-progress"]
+    for o in over:
+        cmd += ["--set", o]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            rows = (b / "metrics.csv").read_text().count("\n") - 1 if (b / "metrics.csv").exists() else 0
+            if rows >= 6 and (b / "latest.pt").exists():  # iterations 5, 6 are past the checkpoint of 4
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    ckpt = load_checkpoint(b / "latest.pt")
+    killed_rows = len(list(csv.DictReader(open(b / "metrics.csv"))))
+    assert killed_rows > ckpt["total_iterations"]  # rows the checkpoint does not hold
+    assert ckpt["elapsed_before_stage_s"] == 0.0 and ckpt["stage_elapsed_s"] > 0
+    resumed_cfg = build_config(ckpt["preset"], ckpt["overrides"], ckpt["ablation"], ckpt["seed"])
+    train(resumed_cfg, b, resume=ckpt, overrides=ckpt["overrides"], progress=False)
+    pa, pb = _params(tmp_path / "a" / "rigid.pt"), _params(b / "rigid.pt")
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    rows = list(csv.DictReader(open(b / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 41)) + [1, 2]
+    steps = [int(r["env_steps_total"]) for r in rows]
+    assert steps == sorted(set(steps)) and steps[-1] == 1280 + 64
+
+
+def test_hours_budget_is_split_over_the_stages(tmp_path):
+    """``hours``: stage 1 gets its share (smoke: max_minutes 1 : 0.25), what it leaves goes to stage 2."""
+    over = TINY + ["stages.0.max_env_steps=100000000", "stages.1.max_env_steps=100000000", "hours=0.002",
+                   "probe_seconds=0"]
+    cfg = build_config("smoke", over, None, 0)
+    assert cfg.stage_budget_s(0, 0.0) == pytest.approx(7.2 * 0.8)
+    assert cfg.stage_budget_s(1, 3.0) == pytest.approx(7.2 - 3.0)
+    summary = train(cfg, tmp_path, overrides=over, progress=False)
+    s1, s2 = summary["stages"]["virtual"], summary["stages"]["rigid"]
+    it1 = s1["wall_s"] / s1["iterations"]
+    assert 5.76 <= s1["wall_s"] <= 5.76 + 3 * it1
+    assert s2["budget_s"] == pytest.approx(7.2 - s1["wall_s"], abs=0.1)
+    assert s1["wall_s"] + s2["wall_s"] <= 7.2 + 3 * it1
+
+
+def test_run_eta_counts_every_later_stage():
+    from semloco.rl.train import run_eta_s
+
+    cfg = build_config("smoke", ["stages.0.max_env_steps=1000", "stages.1.max_env_steps=500"], None, 0)
+    # 100 steps/s: stage 1 has 600 steps (6 s) left, stage 2 needs 5 s (its 15 s budget is longer)
+    assert run_eta_s(cfg, [0, 1], 400, 4.0, 0.0, 100.0) == pytest.approx(11.0)
+    cfg = build_config("smoke", ["hours=0.01"], None, 0)  # 36 s, split 0.8 : 0.2; steps never bind
+    assert run_eta_s(cfg, [0, 1], 0, 10.0, 0.0, 1000.0) == pytest.approx(26.0)
+
+
+def test_asynchronous_collector_run_resumes_with_continuous_metrics(tmp_path):
+    """``async_collection``: the learner trains while a collector process collects; a stopped and
+    resumed run continues its counters and its curves (envs restart in new processes)."""
+    over = TINY + ["async_collection=true", "probe_seconds=0", "stages.1.max_env_steps=32"]
+    cfg = build_config("smoke", over, None, 0)
+    train(cfg, tmp_path, overrides=over, progress=False, max_iterations=2)
+    ckpt = load_checkpoint(tmp_path / "latest.pt")
+    assert ckpt["total_iterations"] == 2 and "env" not in ckpt["trainer"]
+    summary = train(build_config("smoke", ckpt["overrides"], None, 0), tmp_path, resume=ckpt,
+                    overrides=ckpt["overrides"], progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 1]
+    assert [int(r["env_steps_total"]) for r in rows] == [32, 64, 96, 128, 160]
+    assert summary["stages"]["virtual"]["env_steps"] == 128
+    for r in rows:  # the CleanRL-style diagnostics are there on every row
+        for key in ("approx_kl", "clip_fraction", "explained_variance", "steps_per_s", "time/loss"):
+            assert math.isfinite(float(r[key])), key
+
+
+def test_cpu_long_preset_splits_its_hours_as_the_cpu_preset_splits_its_minutes():
+    cfg = build_config("cpu-long", [], None, None)
+    assert cfg.hours == 3.5 and cfg.checkpoint_minutes > 0
+    assert cfg.stage_budget_s(0, 0.0) == pytest.approx(3.5 * 3600 / 3)
+    assert cfg.stage_budget_s(1, 3.5 * 3600 / 3) == pytest.approx(3.5 * 3600 * 2 / 3)
+    assert build_config("cpu-long", ["hours=2"], None, None).hours == 2

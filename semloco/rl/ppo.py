@@ -191,6 +191,41 @@ class EpisodeTracker:
         self.ret, self.length = s["ret"].clone(), s["length"].clone()
 
 
+class TrajectoryEpisodes(EpisodeTracker):
+    """:class:`EpisodeTracker` for batches that come from any of several processes in any order
+    (the asynchronous collector): running sums are keyed by TorchRL's trajectory ids, which are
+    unique across collector processes."""
+
+    def __init__(self):
+        super().__init__(0)
+        self.running: dict[int, tuple[float, float]] = {}
+
+    def update(self, reward: torch.Tensor, done: torch.Tensor, terminated: torch.Tensor,
+               traj_ids: torch.Tensor | None = None) -> None:
+        ids, inverse = torch.unique(traj_ids, return_inverse=True)
+        ret = torch.zeros(len(ids)).index_add_(0, inverse.reshape(-1), reward.reshape(-1).float())
+        length = torch.bincount(inverse.reshape(-1), minlength=len(ids))
+        ended = torch.zeros(len(ids), dtype=torch.bool)
+        ended[inverse[done]] = True
+        fell = torch.zeros(len(ids), dtype=torch.bool)
+        fell[inverse[done & terminated]] = True
+        for i, tid in enumerate(ids.tolist()):
+            r0, n0 = self.running.pop(tid, (0.0, 0.0))
+            r, n = r0 + float(ret[i]), n0 + float(length[i])
+            if ended[i]:
+                self.finished_returns.append(r)
+                self.finished_lengths.append(n)
+                self.finished_falls.append(float(fell[i]))
+            else:
+                self.running[tid] = (r, n)
+
+    def state_dict(self) -> dict:
+        return {}  # the envs restart on resume, and their episodes with them
+
+    def load_state_dict(self, s: dict) -> None:
+        self.running = {}
+
+
 class PPOTrainer:
     """One training stage: env, networks, loss, optimiser, collector.
 
@@ -232,7 +267,7 @@ class PPOTrainer:
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
-        self.episodes = EpisodeTracker(envs_per_batch)
+        self.episodes = TrajectoryEpisodes() if async_collection else EpisodeTracker(envs_per_batch)
         self.iterations = 0
         self.env_steps = 0
 
@@ -294,7 +329,11 @@ class PPOTrainer:
         n, T = data.batch_size
         with watch("bookkeeping"):
             nxt = data["next"]
-            self.episodes.update(nxt["reward"][..., 0], nxt["done"][..., 0], nxt["terminated"][..., 0])
+            ends = (nxt["reward"][..., 0], nxt["done"][..., 0], nxt["terminated"][..., 0])
+            if isinstance(self.episodes, TrajectoryEpisodes):
+                self.episodes.update(*ends, data["collector", "traj_ids"])
+            else:
+                self.episodes.update(*ends)
             metrics = self._batch_metrics(data)
         t1 = time.perf_counter()
         with watch("gae"), torch.no_grad():

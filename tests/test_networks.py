@@ -1,0 +1,64 @@
+"""Networks: the map CNN's sub-pixel input gradient equals PyTorch's, the actor's single estimator
+pass gives the same action and v̂ gradient as the two passes it replaced."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from semloco.rl.networks import Actor, MapEncoder, NetworkConfig, _StridedConv
+
+NET = NetworkConfig(actor_hidden=(16,), critic_hidden=(16,), estimator_hidden=(8,), map_channels=(3, 5), map_features=4)
+
+
+@pytest.mark.parametrize("shape", [(3, 4, 15, 12), (2, 2, 30, 24), (2, 3, 7, 5), (1, 1, 1, 1), (2, 2, 2, 3)])
+def test_strided_conv_gradients_equal_pytorch(shape):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(6, shape[1], 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(6, generator=g, dtype=torch.float64, requires_grad=True)
+    y_ref = F.conv2d(x, w, b, stride=2, padding=1)
+    y = _StridedConv.apply(x, w, b)
+    assert torch.equal(y, y_ref)
+    grad = torch.randn(y.shape, generator=g, dtype=torch.float64)
+    ref = torch.autograd.grad(y_ref, (x, w, b), grad)
+    got = torch.autograd.grad(y, (x, w, b), grad)
+    for r, o in zip(ref, got):
+        assert torch.allclose(r, o, atol=1e-12), (r - o).abs().max()
+
+
+def test_map_encoder_training_path_equals_the_plain_modules():
+    enc = MapEncoder((3, 5), 4)
+    maps = torch.rand(6, 2, 30, 24)
+    plain = enc.head(enc.conv(maps))
+    plain.square().sum().backward()
+    ref = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    out = enc(maps)  # grad enabled on a CPU: the sub-pixel backward
+    assert torch.allclose(out, plain)
+    out.square().sum().backward()
+    for r, p in zip(ref, enc.parameters()):
+        assert torch.allclose(r, p.grad, rtol=1e-5, atol=1e-7)
+    with torch.no_grad():
+        assert torch.allclose(enc(maps), plain)
+
+
+def test_one_estimator_pass_serves_the_policy_and_the_regression_loss():
+    torch.manual_seed(0)
+    actor = Actor(NET)
+    parts = (torch.randn(5, 3), torch.randn(5, 13), torch.randn(5, 54), torch.rand(5, 2, 30, 24))
+    actor.normalizer.update(torch.randn(100, 73) * 2 + 1)
+    loc, v_hat = actor(*parts)
+    assert torch.allclose(loc, actor.act(actor.observation(*parts)), atol=1e-6)
+    assert v_hat.requires_grad
+    # the policy's output does not reach the estimator: v̂ enters the MLP detached
+    loc.sum().backward()
+    assert all(p.grad is None for p in actor.estimator.parameters())
+    target = torch.randn(5, 3)
+    (v_hat - target).square().sum().backward()
+    got = [p.grad.clone() for p in actor.estimator.parameters()]
+    actor.zero_grad()
+    (actor.estimate_velocity(parts[2]) - target).square().sum().backward()
+    for g, p in zip(got, actor.estimator.parameters()):
+        assert torch.allclose(g, p.grad)
