@@ -292,7 +292,9 @@ class PPOTrainer:
             # iteration); the next collection overwrites it, after this iteration is done with it.
             return Collector(self.env, self.policy, return_same_td=True, **common)
         # One env batch per process; env state stays in the workers.
-        factories = [partial(make_env, t) for t in worker_tasks(self.task, self.workers)]
+        # Asynchronous: the learner trains while the workers step, so it keeps a core of its own.
+        tasks = worker_tasks(self.task, self.workers, reserve=1 if self.async_collection else 0)
+        factories = [partial(make_env, t) for t in tasks]
         if self.async_collection:
             return MultiAsyncCollector(factories, self.policy, **common)
         return MultiSyncCollector(factories, self.policy, **common)
@@ -478,13 +480,14 @@ class PPOTrainer:
         self.collector.shutdown()
 
 
-def worker_tasks(task: TaskConfig, workers: int) -> list[TaskConfig]:
-    """``task`` split over ``workers`` processes: N/W envs each, their own seeds, the cores shared."""
+def worker_tasks(task: TaskConfig, workers: int, reserve: int = 0) -> list[TaskConfig]:
+    """``task`` split over ``workers`` processes: N/W envs each, their own seeds, the cores shared
+    (less ``reserve`` cores kept for the learner)."""
     import os
     from dataclasses import replace
 
     n = task.env.num_envs // workers
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = max(1, ((os.cpu_count() or 1) - reserve) // workers)
     return [replace(task, seed=task.seed + 1000 * w,
                     env=replace(task.env, num_envs=n, seed=task.env.seed + 1000 * w, nthread=threads))
             for w in range(workers)]
