@@ -21,8 +21,8 @@ update's minibatch copies, loss forward, backward, optimiser; normalisers), then
 forward and forward + backward on one minibatch of real data, old and new code side by side.
 
 ``--collectors W`` compares the in-process collector with ``W`` collector processes, synchronous
-(TorchRL's ``MultiSyncCollector``) and asynchronous (``MultiAsyncCollector``: collection of the
-next batch runs while the learner updates), in the order sync, processes, async, sync.
+(TorchRL's ``MultiSyncCollector``, for W > 1) and asynchronous (``MultiAsyncCollector``: collection
+of the next batch runs while the learner updates), in the order in-process, sync, async, in-process.
 """
 
 from __future__ import annotations
@@ -352,8 +352,9 @@ def run_profile(task, cfg, a) -> None:
 # ---------------------------------------------------------------------- collectors
 def run_collectors(task, cfg, a, r_bare) -> None:
     batch_n = cfg.num_envs * cfg.ppo.steps_per_env
-    kinds = [("in-process collector", 1, False), (f"{a.collectors} process(es), sync", a.collectors, False),
-             (f"{a.collectors} process(es), async", a.collectors, True), ("in-process collector (again)", 1, False)]
+    w = a.collectors
+    kinds = [("in-process collector", 1, False)] + ([(f"{w} processes, sync", w, False)] if w > 1 else []) \
+        + [(f"{w} process{'es' if w > 1 else ''}, async", w, True), ("in-process collector (again)", 1, False)]
     print(f"\ncollectors (training steps/s; median of {a.iterations} iterations after 2 warm-up; each kind in turn):")
     print(f"{'collector':<34} {'train steps/s':>13} {'÷ bare env':>10} {'wait s':>7} {'update s':>8}")
     for label, workers, is_async in kinds:

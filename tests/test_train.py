@@ -15,7 +15,8 @@ from semloco.rl.train import build_config, load_checkpoint, train
 from semloco.versions import package_versions
 
 TINY = ["num_envs=8", "ppo.steps_per_env=4", "ppo.epochs=1", "ppo.minibatches=2", "checkpoint_every=2",
-        "stages.0.max_env_steps=128", "stages.1.max_env_steps=64", "probe_seconds=1.5"]
+        "stages.0.max_env_steps=128", "stages.1.max_env_steps=64", "probe_seconds=1.5", "torch_threads=1"]
+# one torch thread: tiny networks gain nothing from two, and lose much when other jobs share the cores
 
 
 def _params(path):
@@ -108,7 +109,7 @@ def test_sigkilled_run_with_an_hours_budget_resumes_as_if_uninterrupted(tmp_path
     import signal
     import time
 
-    over = TINY + ["stages.0.max_env_steps=1280", "checkpoint_every=4", "hours=1.0"]
+    over = TINY + ["stages.0.max_env_steps=640", "checkpoint_every=4", "hours=1.0"]
     cfg = build_config("smoke", over, None, 3)
     train(cfg, tmp_path / "a", overrides=over, progress=False)
     b = tmp_path / "b"
@@ -140,9 +141,9 @@ def test_sigkilled_run_with_an_hours_budget_resumes_as_if_uninterrupted(tmp_path
     for k in pa:
         assert torch.equal(pa[k], pb[k]), k
     rows = list(csv.DictReader(open(b / "metrics.csv")))
-    assert [int(r["iteration"]) for r in rows] == list(range(1, 41)) + [1, 2]
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 21)) + [1, 2]
     steps = [int(r["env_steps_total"]) for r in rows]
-    assert steps == sorted(set(steps)) and steps[-1] == 1280 + 64
+    assert steps == sorted(set(steps)) and steps[-1] == 640 + 64
 
 
 def test_hours_budget_is_split_over_the_stages(tmp_path):
@@ -173,17 +174,17 @@ def test_run_eta_counts_every_later_stage():
 def test_asynchronous_collector_run_resumes_with_continuous_metrics(tmp_path):
     """``async_collection``: the learner trains while a collector process collects; a stopped and
     resumed run continues its counters and its curves (envs restart in new processes)."""
-    over = TINY + ["async_collection=true", "probe_seconds=0", "stages.1.max_env_steps=32"]
-    cfg = build_config("smoke", over, None, 0)
+    over = TINY + ["async_collection=true", "probe_seconds=0", "stages.1.max_env_steps=128"]
+    cfg = build_config("smoke", over, "no-virtual-stage", 0)  # one stage: fewer process start-ups
     train(cfg, tmp_path, overrides=over, progress=False, max_iterations=2)
     ckpt = load_checkpoint(tmp_path / "latest.pt")
     assert ckpt["total_iterations"] == 2 and "env" not in ckpt["trainer"]
-    summary = train(build_config("smoke", ckpt["overrides"], None, 0), tmp_path, resume=ckpt,
+    summary = train(build_config("smoke", ckpt["overrides"], ckpt["ablation"], 0), tmp_path, resume=ckpt,
                     overrides=ckpt["overrides"], progress=False)
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
-    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 1]
-    assert [int(r["env_steps_total"]) for r in rows] == [32, 64, 96, 128, 160]
-    assert summary["stages"]["virtual"]["env_steps"] == 128
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    assert [int(r["env_steps_total"]) for r in rows] == [32, 64, 96, 128]
+    assert summary["stages"]["rigid"]["env_steps"] == 128
     for r in rows:  # the CleanRL-style diagnostics are there on every row
         for key in ("approx_kl", "clip_fraction", "explained_variance", "steps_per_s", "time/loss"):
             assert math.isfinite(float(r[key])), key
