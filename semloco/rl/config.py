@@ -163,9 +163,11 @@ def preset(name: str) -> TrainConfig:
         # Measured on 2 cores (benchmarks/train_throughput.py): with the paper's [512, 256, 128] MLPs
         # and a (8, 16) map encoder the PPO update of 6144 steps takes ~2.2× longer than with these
         # sizes, and the update, not the simulation, bounds the steps a 20-minute stage gets.
+        # 2 epochs × 4 minibatches: half the update of 4 × 4, and stage 1 walked after fewer env
+        # steps (0.4 M against 0.5 M; 1 epoch: 0.6 M; benchmarks/learning_speed.py, README).
         return TrainConfig(
             preset="cpu", num_envs=256, torch_threads=1,
-            ppo=PPOConfig(epochs=4),
+            ppo=PPOConfig(epochs=2),
             networks=NetworkConfig(actor_hidden=(256, 128, 64), critic_hidden=(256, 128, 64),
                                    map_channels=(4, 8), map_features=32),
             stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True),
