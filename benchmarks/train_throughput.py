@@ -33,6 +33,7 @@ import time
 from dataclasses import replace
 
 import torch
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from _common import machine, stepping_action
@@ -40,7 +41,7 @@ from semloco.envs import Go2Env
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
 from semloco.rl.config import apply_overrides, preset
-from semloco.rl.networks import ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor, make_critic
+from semloco.rl.networks import ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor
 from semloco.rl.ppo import PPOTrainer, Stopwatch, _unique
 from semloco.rl.task import make_env
 
@@ -79,8 +80,14 @@ class _LegacyActor(nn.Module):
         m = obs[..., ob.VECTOR_DIM:].reshape(*obs.shape[:-1], 2, *MAP_SHAPE)
         return a.mlp(torch.cat([vector, _legacy_encode(a.encoder, m)], -1)), obs[..., ob.PROPRIO_SLICES["lin_vel_estimate"]]
 
+    def forward_with_features(self, command, behaviour, proprio, maps):
+        loc, v_hat = self(command, behaviour, proprio, maps)
+        return loc, v_hat, loc.new_zeros(*loc.shape[:-1], 0)  # its critic had a CNN of its own
+
 
 class _LegacyCritic(nn.Module):
+    """The critic before issue 13: a CNN of its own over the noiseless maps (``critic_map_features="own"``)."""
+
     def __init__(self, critic: Critic):
         super().__init__()
         self.critic = critic
@@ -106,9 +113,9 @@ class LegacyTrainer(PPOTrainer):
 
         self.task, self.ppo, self.device = task, ppo, torch.device("cpu")
         self.num_envs, self.workers, self.async_collection = task.env.num_envs, 1, False
-        self.actor_net, self.critic_net = Actor(networks), Critic(networks)
+        self.actor_net, self.critic_net = Actor(networks), Critic(replace(networks, critic_map_features="own"))
         self.policy = make_actor(_LegacyActor(self.actor_net), init_log_std=networks.init_log_std)
-        self.value = make_critic(_LegacyCritic(self.critic_net))
+        self.value = TensorDictModule(_LegacyCritic(self.critic_net), in_keys=CRITIC_IN_KEYS, out_keys=["state_value"])
         self.loss = ClipPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
                                 critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
                                 clip_value=ppo.clip_value)
@@ -179,22 +186,22 @@ class LegacyTrainer(PPOTrainer):
 class CollectTimer:
     """Seconds spent in the env's steps and the policy's forward passes inside the collector."""
 
-    def __init__(self, trainer: PPOTrainer):
+    def __init__(self, trainer: PPOTrainer, clock):
         self.env_s = self.policy_s = 0.0
         env = trainer.env
         step = env.step_and_maybe_reset
 
         def timed_step(*args, **kwargs):
-            t = time.perf_counter()
+            t = clock()
             try:
                 return step(*args, **kwargs)
             finally:
-                self.env_s += time.perf_counter() - t
+                self.env_s += clock() - t
 
         env.step_and_maybe_reset = timed_step
         self._t = 0.0
-        trainer.policy.register_forward_pre_hook(lambda *_: setattr(self, "_t", time.perf_counter()))
-        trainer.policy.register_forward_hook(lambda *_: setattr(self, "policy_s", self.policy_s + time.perf_counter() - self._t))
+        trainer.policy.register_forward_pre_hook(lambda *_: setattr(self, "_t", clock()))
+        trainer.policy.register_forward_hook(lambda *_: setattr(self, "policy_s", self.policy_s + clock() - self._t))
 
     def pop(self) -> tuple[float, float]:
         out = (self.env_s, self.policy_s)
@@ -210,9 +217,12 @@ PARTS = (("collect", "collect (all)"), ("collect/env", "  env steps (all transfo
          ("iteration", "iteration"))
 
 
-def profile_iterations(trainers: dict, iterations: int) -> dict[str, dict[str, float]]:
-    """Median seconds of each part per iteration, the trainers run alternately."""
-    timers = {name: CollectTimer(t) for name, t in trainers.items()}
+def profile_iterations(trainers: dict, iterations: int, clock) -> dict[str, dict[str, float]]:
+    """Median seconds (on ``clock``) of each part per iteration, the trainers run alternately."""
+    timers = {}
+    for name, t in trainers.items():
+        t.clock = clock
+        timers[name] = CollectTimer(t, clock)
     rows = {name: [] for name in trainers}
     for i in range(iterations + 1):
         for name, tr in trainers.items():
@@ -223,47 +233,55 @@ def profile_iterations(trainers: dict, iterations: int) -> dict[str, dict[str, f
             parts = {k[len("time/"):]: v for k, v in m.items() if k.startswith("time/")}
             parts["collect/env"], parts["collect/policy"] = env_s, policy_s
             parts["collect/collector"] = parts["collect"] - env_s - policy_s
-            parts["update"] = m["update_s"]
-            parts["iteration"] = m["collect_s"] + m["update_s"]
+            parts["update"] = sum(v for k, v in parts.items() if k not in ("collect", "bookkeeping")
+                                  and not k.startswith("collect/"))
+            parts["iteration"] = parts["update"] + parts["collect"] + parts["bookkeeping"]
             rows[name].append(parts)
     return {name: {k: median([r.get(k, 0.0) for r in rs]) for k, _ in PARTS} for name, rs in rows.items()}
 
 
 def _time(fn, reps: int) -> float:
+    """Median CPU seconds of the calling thread per call (one torch thread computes there)."""
     fn()
     ts = []
     for _ in range(reps):
-        t = time.perf_counter()
+        t = time.thread_time()
         fn()
-        ts.append(time.perf_counter() - t)
+        ts.append(time.thread_time() - t)
     return median(ts)
 
 
-def network_rows(new: PPOTrainer, batch, reps: int) -> list[tuple[str, float, float, float, float]]:
+def network_rows(new: PPOTrainer, networks: NetworkConfig, batch, reps: int) -> list[tuple[str, float, float, float, float]]:
     """``(part, old fwd, old fwd+bwd, new fwd, new fwd+bwd)`` seconds on one minibatch, old and new
-    code of each part timed alternately on the same modules and data."""
+    code of each part timed alternately on the same data (the old critic: a CNN of its own)."""
     a, c = new.actor_net, new.critic_net
+    old_c = Critic(replace(networks, critic_map_features="own"))
     cmd, beh, pro, maps = (batch[k] for k in (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS))
     cs, cmaps = batch[ob.CRITIC_STATE], batch[ob.CRITIC_MAPS]
-    legacy_actor, legacy_critic = _LegacyActor(a), _LegacyCritic(c)
+    legacy_actor, legacy_critic = _LegacyActor(a), _LegacyCritic(old_c)
     v_hat = a.estimate_velocity(pro).detach()
-    actor_vec = torch.cat([a.normalizer(a.vector(cmd, beh, v_hat, pro)), a.encoder(maps).detach()], -1)
-    critic_vec = torch.cat([c.normalizer(c.vector(cmd, beh, pro, cs)), c.encoder(cmaps).detach()], -1)
+    features = a.encoder(maps).detach()
+    actor_vec = torch.cat([a.normalizer(a.vector(cmd, beh, v_hat, pro)), features], -1)
+    critic_vec = torch.cat([c.normalizer(c.vector(cmd, beh, pro, cs)), features], -1)
 
     def first(y):
         return y[0] if isinstance(y, tuple) else y
+
+    def none():
+        return None
 
     parts = [
         ("velocity estimator", lambda: a.estimate_velocity(pro), lambda: a.estimate_velocity(pro)),
         ("actor map CNN", lambda: _legacy_encode(a.encoder, maps), lambda: a.encoder(maps)),
         ("actor MLP", lambda: a.mlp(actor_vec), lambda: a.mlp(actor_vec)),
-        ("critic map CNN", lambda: _legacy_encode(c.encoder, cmaps), lambda: c.encoder(cmaps)),
-        ("critic MLP", lambda: c.mlp(critic_vec), lambda: c.mlp(critic_vec)),
+        # the new critic reads the actor's features: no CNN of its own
+        ("critic map CNN", lambda: _legacy_encode(old_c.encoder, cmaps), none),
+        ("critic MLP", lambda: old_c.mlp(critic_vec), lambda: c.mlp(critic_vec)),
         # the old loss ran the estimator a second time, for its regression loss
         ("whole actor (+ estimator loss pass)",
          lambda: (first(legacy_actor(cmd, beh, pro, maps)), a.estimate_velocity(pro)),
          lambda: a(cmd, beh, pro, maps)),
-        ("whole critic", lambda: legacy_critic(cmd, beh, pro, cs, cmaps), lambda: c(cmd, beh, pro, cs, cmaps)),
+        ("whole critic", lambda: legacy_critic(cmd, beh, pro, cs, cmaps), lambda: c(cmd, beh, pro, cs, features)),
     ]
     out = []
     for name, old, new_fn in parts:
@@ -276,6 +294,8 @@ def network_rows(new: PPOTrainer, batch, reps: int) -> list[tuple[str, float, fl
         def fb(f):
             def run():
                 y = f()
+                if y is None:
+                    return
                 ys = y if isinstance(y, tuple) else (y,)
                 sum(first(t).sum() for t in ys).backward()
             return run
@@ -285,7 +305,7 @@ def network_rows(new: PPOTrainer, batch, reps: int) -> list[tuple[str, float, fl
             for j, fn in enumerate((fwd(old), fb(old), fwd(new_fn), fb(new_fn))):
                 times[j].append(_time(fn, reps))
         out.append((name, *map(median, times)))
-    for p in new._params:
+    for p in list(new._params) + list(old_c.parameters()):
         p.grad = None
     return out
 
@@ -306,18 +326,23 @@ def optimizer_rows(new: PPOTrainer, reps: int) -> list[tuple[str, float]]:
 
 
 def run_profile(task, cfg, a) -> None:
-    trainers = {"before": LegacyTrainer(task, cfg.ppo, cfg.networks), "after": PPOTrainer(task, cfg.ppo, cfg.networks)}
-    parts = profile_iterations(trainers, a.iterations)
+    before_ppo = replace(cfg.ppo, epochs=a.before_epochs) if a.before_epochs else cfg.ppo
+    trainers = {"before": LegacyTrainer(task, before_ppo, cfg.networks), "after": PPOTrainer(task, cfg.ppo, cfg.networks)}
+    clock = time.process_time if a.clock == "cpu" else time.perf_counter
+    parts = profile_iterations(trainers, a.iterations, clock)
     batch_n = cfg.num_envs * cfg.ppo.steps_per_env
-    print(f"\nper iteration of {batch_n} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches), "
-          f"median of {a.iterations}, the two trainers alternating:")
+    unit = "CPU seconds of the process (all its threads)" if a.clock == "cpu" else "wall-clock seconds"
+    print(f"\nper iteration of {batch_n} steps, {unit}, median of {a.iterations}, the two trainers alternating; "
+          f"before: {before_ppo.epochs} epochs × {before_ppo.minibatches} minibatches, after: {cfg.ppo.epochs} × "
+          f"{cfg.ppo.minibatches}:")
     print(f"{'part':<40} {'before s':>9} {'after s':>9} {'after/before':>12}")
     for key, label in PARTS:
         b, f = parts["before"][key], parts["after"][key]
         print(f"{label:<40} {b:>9.3f} {f:>9.3f} {f / b if b > 0 else float('nan'):>12.2f}")
-    for name, tr in trainers.items():
-        p = parts[name]
-        print(f"{name}: training {batch_n / p['iteration']:.0f} steps/s, collection {batch_n / p['collect']:.0f} steps/s")
+    if a.clock == "wall":
+        for name, tr in trainers.items():
+            p = parts[name]
+            print(f"{name}: training {batch_n / p['iteration']:.0f} steps/s, collection {batch_n / p['collect']:.0f} steps/s")
 
     new = trainers["after"]
     data = next(new._iterator)  # one more batch, advantages for a real minibatch
@@ -325,14 +350,14 @@ def run_profile(task, cfg, a) -> None:
     data["next", "reward"] = data["next", "reward"] * cfg.ppo.reward_scale
     new.gae(data)
     mb = batch_n // cfg.ppo.minibatches
-    flat = data.reshape(-1).select(*new._loss_keys, strict=False)
+    flat = data.reshape(-1).select(*new._loss_keys, ob.CRITIC_MAPS, strict=False)
     batch = flat[torch.randperm(flat.shape[0])[:mb]]
-    rows = network_rows(new, batch, a.reps)
-    print(f"\nnetworks on one minibatch of {mb} (ms; median of 3 × {a.reps}, old and new code alternating):")
+    rows = network_rows(new, cfg.networks, batch, a.reps)
+    print(f"\nnetworks on one minibatch of {mb} (thread CPU ms; median of 3 × {a.reps}, old and new code alternating):")
     print(f"{'part':<38} {'old fwd':>8} {'old f+b':>8} {'new fwd':>8} {'new f+b':>8}")
     for name, *t in rows:
         print(f"{name:<38} " + " ".join(f"{1e3 * x:>8.2f}" for x in t))
-    print(f"\noptimiser on the {sum(p.numel() for p in new._params):,} parameters (ms per call):")
+    print(f"\noptimiser on the {sum(p.numel() for p in new._params):,} parameters (thread CPU ms per call):")
     for name, t in optimizer_rows(new, a.reps):
         print(f"{name:<38} {1e3 * t:>8.3f}")
     # the loss's own overhead: functional (parameters swapped in per call) vs not
@@ -384,6 +409,10 @@ def main():
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--reps", type=int, default=5, help="repetitions of each network timing (--profile)")
     p.add_argument("--profile", action="store_true", help="per-part timings, the trainer before and after issue 13")
+    p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                   help="--profile's clock: CPU seconds (robust to other jobs on the cores) or wall clock")
+    p.add_argument("--before-epochs", type=int, default=None,
+                   help="--profile: epochs of the trainer before issue 13 (its preset had 4; default: the same)")
     p.add_argument("--collectors", type=int, default=0, metavar="W",
                    help="also compare in-process, W sync and W async collector processes")
     p.add_argument("--torch-threads", type=int, default=None, help="default: the preset's (cpu: 1)")
@@ -433,6 +462,7 @@ def main():
         if i > 0:
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
+    update_cpu = update_thread_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
     bare.close()
@@ -446,11 +476,29 @@ def main():
     print(f"{'collector + policy network':<34} {r_collect:>10.0f} {r_collect / r_ref:>10.2f}")
     print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
-          f"{t_update:.2f} s; {torch.get_num_threads()} torch thread(s); load average {_loadavg()}")
+          f"{t_update:.2f} s wall clock, {update_cpu:.2f} s of thread CPU time; {torch.get_num_threads()} "
+          f"torch thread(s); load average {_loadavg()}")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:
         run_collectors(task, cfg, a, r_ref)
+
+
+def update_thread_time(trainer: PPOTrainer, reps: int) -> float:
+    """Median CPU seconds of the learner's thread for one update (GAE, epochs, normalisers) of a
+    collected batch: what the update costs on a core of its own, whatever else runs on the machine
+    (one torch thread computes in the calling thread)."""
+    data = next(trainer._iterator).copy()
+    data["next", "reward"] = data["next", "reward"] * trainer.ppo.reward_scale
+    out = []
+    for _ in range(reps):
+        d = data.copy()
+        t = time.thread_time()
+        trainer.gae(d)
+        trainer._update(d.reshape(-1))
+        trainer._update_normalizers(d)
+        out.append(time.thread_time() - t)
+    return median(out)
 
 
 def _loadavg() -> str:

@@ -93,7 +93,7 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     net = NetworkConfig(actor_hidden=(16,), critic_hidden=(16,), estimator_hidden=(8,), map_channels=(2, 2),
                         map_features=4)
     actor, critic = Actor(net), Critic(net)
-    policy, value = make_actor(actor), make_critic(critic)
+    policy, value = make_actor(actor), make_critic(critic, actor)
     loss = ClipPPOLoss(policy, value, clip_epsilon=0.2, entropy_coeff=0.0, critic_coeff=1.0, loss_critic_type="l2")
     g = torch.Generator().manual_seed(0)
     n = 64
@@ -115,21 +115,24 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     assert float(out["clip_fraction"]) == 0.0
 
 
-def _tiny_trainer(**kw):
+def _tiny_trainer(critic_maps: str = "actor", **kw):
     from semloco.rl.ppo import PPOTrainer
     from semloco.rl.train import build_config
 
-    over = ["num_envs=6", "ppo.steps_per_env=8", "ppo.epochs=2", "ppo.minibatches=3", "task.env.episode_length_s=0.1"]
+    over = ["num_envs=6", "ppo.steps_per_env=8", "ppo.epochs=2", "ppo.minibatches=3", "task.env.episode_length_s=0.1",
+            f"networks.critic_map_features={critic_maps}"]
     cfg = build_config("smoke", over, None, 0)
     return PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, **kw), cfg
 
 
-def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data():
+@pytest.mark.parametrize("critic_maps", ["actor", "own"])
+def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_maps):
     """The shifted values (next state = the following root state unless the episode ended) equal
-    TorchRL's GAE evaluating the critic on every root and next state, time-outs included."""
+    TorchRL's GAE evaluating the critic on every root and next state, time-outs included (a critic
+    on the actor's map features: those the policy stored, or recomputed for the next states)."""
     from torchrl.objectives.value import GAE
 
-    trainer, cfg = _tiny_trainer()
+    trainer, cfg = _tiny_trainer(critic_maps)
     try:
         data = next(trainer._iterator).copy()
         assert data["next", "truncated"][:, :-1].any()  # 5-step episodes: resets inside the batch
@@ -143,7 +146,8 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data():
         trainer.close()
 
 
-def test_update_equals_the_plain_ppo_step_it_replaced():
+@pytest.mark.parametrize("critic_maps", ["actor", "own"])
+def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
     """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
     gradients, a non-functional loss) moves the parameters as the plain implementation does:
     ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam."""
@@ -151,7 +155,7 @@ def test_update_equals_the_plain_ppo_step_it_replaced():
 
     from torchrl.objectives import ClipPPOLoss
 
-    trainer, cfg = _tiny_trainer()
+    trainer, cfg = _tiny_trainer(critic_maps)
     ppo = cfg.ppo
     try:
         data = next(trainer._iterator).copy()

@@ -4,8 +4,9 @@ Actor (the paper's architecture): a velocity estimator MLP [256, 128] (ELU) turn
 proprioception into v̂; O_t is assembled (:mod:`semloco.rl.observation`); a strided CNN encodes the
 two maps; its features and the normalised 73 vector entries of O_t feed an MLP [512, 256, 128]
 (ELU) that outputs the mean action. The policy is Gaussian with a learned, state-independent
-std (:func:`make_actor`). The critic sees the same parts plus the privileged state and the
-noiseless maps through its own CNN.
+std (:func:`make_actor`). The critic sees the same parts plus the privileged state, and the
+actor's map features (one CNN, as in the paper) or, optionally, the noiseless maps through a CNN
+of its own.
 
 The estimator is trained by regression on the true velocity (``lin_vel_target``); the policy
 gradient does not flow into it (v̂ is detached), as on the robot it is just another sensor.
@@ -16,7 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import (AddStateIndependentNormalScale, TensorDictModule, TensorDictModuleBase,
+                             TensorDictSequential)
 from torch import nn
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
@@ -38,11 +41,17 @@ class NetworkConfig:
     map_features: int = 64
     init_log_std: float = 0.0
     """log σ of the Gaussian at initialisation."""
+    critic_map_features: str = "actor"
+    """The critic's map features: ``"actor"``, those of the actor's CNN (one encoder, as the paper's
+    network; detached, so the value loss does not train it) or ``"own"``, a CNN of its own over the
+    noiseless maps (a second CNN forward and backward in every minibatch)."""
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
             if any(int(h) < 1 for h in getattr(self, name)):
                 raise ValueError(f"{name}: sizes must be >= 1")
+        if self.critic_map_features not in ("actor", "own"):
+            raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'actor' or 'own'")
 
 
 def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:
@@ -196,41 +205,55 @@ class Actor(nn.Module):
     def forward(self, command, behaviour, proprio, maps):
         """``(loc [N, 12], v̂ [N, 3])``: the same numbers as ``act(observation(...))``, without
         assembling O_t; v̂ keeps its graph so that one estimator pass also serves its regression loss."""
+        return self.forward_with_features(command, behaviour, proprio, maps)[:2]
+
+    def forward_with_features(self, command, behaviour, proprio, maps):
+        """``(loc, v̂, map features [N, F])``: :meth:`forward` and the CNN's features (for the critic)."""
         v_hat = self.estimate_velocity(proprio)
         vector = self.normalizer(self.vector(command, behaviour, v_hat, proprio))
-        return self.mlp(torch.cat([vector, self.encoder(maps)], -1)), v_hat
+        features = self.encoder(maps)
+        return self.mlp(torch.cat([vector, features], -1)), v_hat, features
 
 
 class Critic(nn.Module):
-    """State value from the policy's parts plus the privileged state and noiseless maps."""
+    """State value from the policy's parts, the privileged state and map features: the actor's
+    (``critic_map_features="actor"``, passed in) or its own CNN's over the noiseless maps."""
 
     def __init__(self, config: NetworkConfig = NetworkConfig()):
         super().__init__()
         size = 3 + 13 + ob.PROPRIO_ENV_DIM + ob.CRITIC_STATE_DIM
         self.normalizer = EmpiricalNormalizer(size)
-        self.encoder = MapEncoder(config.map_channels, config.map_features)
+        self.own_encoder = config.critic_map_features == "own"
+        if self.own_encoder:
+            self.encoder = MapEncoder(config.map_channels, config.map_features)
         self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1)
 
     def vector(self, command, behaviour, proprio, critic_state) -> torch.Tensor:
         return torch.cat([command, behaviour, proprio, critic_state], -1)
 
-    def forward(self, command, behaviour, proprio, critic_state, critic_maps):
+    def forward(self, command, behaviour, proprio, critic_state, maps_or_features):
+        """``maps_or_features``: the noiseless maps ``[N, 2, 30, 24]`` (own CNN) or the actor's map
+        features ``[N, F]`` (used detached)."""
         x = self.normalizer(self.vector(command, behaviour, proprio, critic_state))
-        return self.mlp(torch.cat([x, self.encoder(critic_maps)], -1))
+        features = self.encoder(maps_or_features) if self.own_encoder else maps_or_features.detach()
+        return self.mlp(torch.cat([x, features], -1))
 
 
 ACTOR_IN_KEYS = [ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS]
 CRITIC_IN_KEYS = [ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.CRITIC_STATE, ob.CRITIC_MAPS]
 LIN_VEL_ESTIMATE = "lin_vel_estimate"
+MAP_FEATURES = "map_features"
+"""The actor's CNN features ``[N, F]``, written by the policy for a critic that reads them."""
 
 
 def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -> ProbabilisticActor:
     """The TorchRL policy: Gaussian over actions with a learned state-independent std.
 
-    Reads :data:`ACTOR_IN_KEYS`; writes ``loc``, ``scale``, ``action``, the log-probability and
-    ``lin_vel_estimate``.
+    Reads :data:`ACTOR_IN_KEYS`; writes ``loc``, ``scale``, ``action``, the log-probability,
+    ``lin_vel_estimate`` and :data:`MAP_FEATURES`.
     """
-    core = TensorDictModule(actor, in_keys=ACTOR_IN_KEYS, out_keys=["loc_raw", LIN_VEL_ESTIMATE])
+    core = TensorDictModule(actor, in_keys=ACTOR_IN_KEYS, out_keys=["loc_raw", LIN_VEL_ESTIMATE, MAP_FEATURES],
+                            method="forward_with_features")
     scale = TensorDictModule(AddStateIndependentNormalScale(num_actions, scale_mapping="exp",
                                                             init_value=init_log_std),
                              in_keys=["loc_raw"], out_keys=["loc", "scale"])
@@ -240,6 +263,39 @@ def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -
     )
 
 
-def make_critic(critic: Critic) -> TensorDictModule:
-    """The TorchRL value module: reads :data:`CRITIC_IN_KEYS`, writes ``state_value [.., 1]``."""
-    return TensorDictModule(critic, in_keys=CRITIC_IN_KEYS, out_keys=["state_value"])
+class CriticModule(TensorDictModuleBase):
+    """The TorchRL value module: reads :data:`CRITIC_IN_KEYS`, writes ``state_value [.., 1]``.
+
+    A critic on the actor's map features takes them from the tensordict when the actor has just
+    written them there (in the loss, the actor's pass comes first: the CNN runs once), and
+    otherwise runs the actor's encoder on the policy's maps itself, without gradient.
+    """
+
+    def __init__(self, critic: Critic, actor: Actor | None = None):
+        super().__init__()
+        if not critic.own_encoder and actor is None:
+            raise ValueError("a critic on the actor's map features needs the actor")
+        self.critic = critic
+        self._actor = [actor]  # a reference, not a submodule: the encoder's weights are the actor's
+        self.in_keys = list(CRITIC_IN_KEYS) if critic.own_encoder else list(CRITIC_IN_KEYS[:-1]) + [ob.OBS_MAPS]
+        self.optional_keys = [] if critic.own_encoder else [MAP_FEATURES]
+        """Keys read when present (a caller selecting inputs should keep them)."""
+        self.out_keys = ["state_value"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        c = self.critic
+        parts = [tensordict.get(k) for k in (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.CRITIC_STATE)]
+        if c.own_encoder:
+            maps = tensordict.get(ob.CRITIC_MAPS)
+        else:
+            maps = tensordict.get(MAP_FEATURES, None)
+            if maps is None:
+                with torch.no_grad():
+                    maps = self._actor[0].encoder(tensordict.get(ob.OBS_MAPS))
+        tensordict.set("state_value", c(*parts, maps))
+        return tensordict
+
+
+def make_critic(critic: Critic, actor: Actor | None = None) -> CriticModule:
+    """The TorchRL value module of ``critic`` (``actor``: the one whose map features it reads)."""
+    return CriticModule(critic, actor)

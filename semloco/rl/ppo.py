@@ -27,7 +27,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
+from semloco.rl.networks import (ACTOR_IN_KEYS, LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
                                  make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
@@ -84,14 +84,14 @@ class Advantage:
 
     @torch.no_grad()
     def __call__(self, data: TensorDictBase) -> TensorDictBase:
-        in_keys = self.value_module.in_keys
+        in_keys = list(self.value_module.in_keys) + list(getattr(self.value_module, "optional_keys", []))
         nxt = data.get("next")
-        value = self.value_module(data.select(*in_keys)).get("state_value")
+        value = self.value_module(data.select(*in_keys, strict=False)).get("state_value")
         own = nxt.get("done").reshape(value.shape[:-1]).clone()
         own[..., -1] = True
         next_value = torch.empty_like(value)
         next_value[..., :-1, :] = value[..., 1:, :]
-        next_value[own] = self.value_module(nxt.select(*in_keys)[own]).get("state_value")
+        next_value[own] = self.value_module(nxt.select(*in_keys, strict=False)[own]).get("state_value")
         data.set("state_value", value)
         data.set(("next", "state_value"), next_value)
         return self.gae(data)
@@ -131,18 +131,20 @@ class SemLocoPPOLoss(ClipPPOLoss):
 
 
 class Stopwatch:
-    """Wall-clock seconds per named part of an iteration (``with watch("gae"): ...``)."""
+    """Seconds per named part of an iteration (``with watch("gae"): ...``) on ``clock``: wall clock
+    by default; ``time.process_time`` counts CPU seconds, which other jobs on the cores do not inflate."""
 
-    def __init__(self):
+    def __init__(self, clock=time.perf_counter):
+        self.clock = clock
         self.seconds: dict[str, float] = {}
 
     @contextmanager
     def __call__(self, name: str):
-        t = time.perf_counter()
+        t = self.clock()
         try:
             yield
         finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
+            self.seconds[name] = self.seconds.get(name, 0.0) + self.clock() - t
 
 
 def explained_variance(value: torch.Tensor, target: torch.Tensor) -> float:
@@ -251,7 +253,7 @@ class PPOTrainer:
         self.policy = make_actor(self.actor_net, init_log_std=networks.init_log_std).to(self.device)
         if log_std is not None:
             self.log_std_param.data.copy_(log_std)
-        self.value = make_critic(self.critic_net).to(self.device)
+        self.value = make_critic(self.critic_net, self.actor_net).to(self.device)
         self.loss = self._make_loss()
         self.gae = make_advantage(self.value, ppo)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
@@ -263,13 +265,16 @@ class PPOTrainer:
         self.collector = self._make_collector()
         self._iterator = iter(self.collector)
         self._loss_keys = tuple(dict.fromkeys(
-            list(ACTOR_IN_KEYS) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+            list(ACTOR_IN_KEYS) + list(self.value.in_keys) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
         self.episodes = TrajectoryEpisodes() if async_collection else EpisodeTracker(envs_per_batch)
         self.iterations = 0
         self.env_steps = 0
+
+    clock = staticmethod(time.perf_counter)
+    """Clock of the ``time/<part>`` metrics (benchmarks set ``time.process_time``)."""
 
     def _make_loss(self) -> SemLocoPPOLoss:
         ppo = self.ppo
@@ -321,7 +326,7 @@ class PPOTrainer:
     def iteration(self) -> dict[str, float]:
         """Collect one batch and update; returns the iteration's metrics (``time/<part>``: seconds
         spent in each part of this iteration)."""
-        watch = Stopwatch()
+        watch = Stopwatch(self.clock)
         t0 = time.perf_counter()
         with watch("collect"):
             data = next(self._iterator)  # [N, T], or [W, N/W, T] from several workers
