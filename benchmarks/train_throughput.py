@@ -274,14 +274,15 @@ def network_rows(new: PPOTrainer, networks: NetworkConfig, batch, reps: int) -> 
         ("velocity estimator", lambda: a.estimate_velocity(pro), lambda: a.estimate_velocity(pro)),
         ("actor map CNN", lambda: _legacy_encode(a.encoder, maps), lambda: a.encoder(maps)),
         ("actor MLP", lambda: a.mlp(actor_vec), lambda: a.mlp(actor_vec)),
-        # the new critic reads the actor's features: no CNN of its own
-        ("critic map CNN", lambda: _legacy_encode(old_c.encoder, cmaps), none),
+        # a critic on the actor's features (critic_map_features="actor"/"shared") has no CNN of its own
+        ("critic map CNN", lambda: _legacy_encode(old_c.encoder, cmaps), (lambda: c.encoder(cmaps)) if c.own_encoder else none),
         ("critic MLP", lambda: old_c.mlp(critic_vec), lambda: c.mlp(critic_vec)),
         # the old loss ran the estimator a second time, for its regression loss
         ("whole actor (+ estimator loss pass)",
          lambda: (first(legacy_actor(cmd, beh, pro, maps)), a.estimate_velocity(pro)),
          lambda: a(cmd, beh, pro, maps)),
-        ("whole critic", lambda: legacy_critic(cmd, beh, pro, cs, cmaps), lambda: c(cmd, beh, pro, cs, features)),
+        ("whole critic", lambda: legacy_critic(cmd, beh, pro, cs, cmaps),
+         lambda: c(cmd, beh, pro, cs, cmaps if c.own_encoder else features)),
     ]
     out = []
     for name, old, new_fn in parts:

@@ -115,7 +115,7 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     assert float(out["clip_fraction"]) == 0.0
 
 
-def _tiny_trainer(critic_maps: str = "actor", **kw):
+def _tiny_trainer(critic_maps: str = "own", **kw):
     from semloco.rl.ppo import PPOTrainer
     from semloco.rl.train import build_config
 
@@ -125,7 +125,7 @@ def _tiny_trainer(critic_maps: str = "actor", **kw):
     return PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, **kw), cfg
 
 
-@pytest.mark.parametrize("critic_maps", ["actor", "own"])
+@pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
 def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_maps):
     """The shifted values (next state = the following root state unless the episode ended) equal
     TorchRL's GAE evaluating the critic on every root and next state, time-outs included (a critic
@@ -146,7 +146,7 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_ma
         trainer.close()
 
 
-@pytest.mark.parametrize("critic_maps", ["actor", "own"])
+@pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
 def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
     """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
     gradients, a non-functional loss) moves the parameters as the plain implementation does:

@@ -4,9 +4,9 @@ Actor (the paper's architecture): a velocity estimator MLP [256, 128] (ELU) turn
 proprioception into v̂; O_t is assembled (:mod:`semloco.rl.observation`); a strided CNN encodes the
 two maps; its features and the normalised 73 vector entries of O_t feed an MLP [512, 256, 128]
 (ELU) that outputs the mean action. The policy is Gaussian with a learned, state-independent
-std (:func:`make_actor`). The critic sees the same parts plus the privileged state, and the
-actor's map features (one CNN, as in the paper) or, optionally, the noiseless maps through a CNN
-of its own.
+std (:func:`make_actor`). The critic sees the same parts plus the privileged state and the
+noiseless maps through a CNN of its own, or, optionally, the actor's map features (one CNN, as in
+the paper's network).
 
 The estimator is trained by regression on the true velocity (``lin_vel_target``); the policy
 gradient does not flow into it (v̂ is detached), as on the robot it is just another sensor.
@@ -41,17 +41,18 @@ class NetworkConfig:
     map_features: int = 64
     init_log_std: float = 0.0
     """log σ of the Gaussian at initialisation."""
-    critic_map_features: str = "actor"
-    """The critic's map features: ``"actor"``, those of the actor's CNN (one encoder, as the paper's
-    network; detached, so the value loss does not train it) or ``"own"``, a CNN of its own over the
-    noiseless maps (a second CNN forward and backward in every minibatch)."""
+    critic_map_features: str = "own"
+    """The critic's map features: ``"own"``, a CNN of its own over the noiseless maps, or those of
+    the actor's CNN (one encoder, as the paper's network), ``"shared"`` (the value loss trains the
+    encoder too) or ``"actor"`` (detached: only the policy loss trains it). One CNN makes the
+    update 1.6× faster, but stage 1 walked after 0.8 M env steps instead of 0.4 M (README)."""
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
             if any(int(h) < 1 for h in getattr(self, name)):
                 raise ValueError(f"{name}: sizes must be >= 1")
-        if self.critic_map_features not in ("actor", "own"):
-            raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'actor' or 'own'")
+        if self.critic_map_features not in ("shared", "actor", "own"):
+            raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'shared', 'actor' or 'own'")
 
 
 def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:
@@ -224,6 +225,7 @@ class Critic(nn.Module):
         size = 3 + 13 + ob.PROPRIO_ENV_DIM + ob.CRITIC_STATE_DIM
         self.normalizer = EmpiricalNormalizer(size)
         self.own_encoder = config.critic_map_features == "own"
+        self.detach_features = config.critic_map_features == "actor"
         if self.own_encoder:
             self.encoder = MapEncoder(config.map_channels, config.map_features)
         self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1)
@@ -233,9 +235,12 @@ class Critic(nn.Module):
 
     def forward(self, command, behaviour, proprio, critic_state, maps_or_features):
         """``maps_or_features``: the noiseless maps ``[N, 2, 30, 24]`` (own CNN) or the actor's map
-        features ``[N, F]`` (used detached)."""
+        features ``[N, F]``."""
         x = self.normalizer(self.vector(command, behaviour, proprio, critic_state))
-        features = self.encoder(maps_or_features) if self.own_encoder else maps_or_features.detach()
+        if self.own_encoder:
+            features = self.encoder(maps_or_features)
+        else:
+            features = maps_or_features.detach() if self.detach_features else maps_or_features
         return self.mlp(torch.cat([x, features], -1))
 
 
