@@ -236,8 +236,10 @@ def profile_iterations(trainers: dict, iterations: int, clock) -> dict[str, dict
             parts["update"] = sum(v for k, v in parts.items() if k not in ("collect", "bookkeeping")
                                   and not k.startswith("collect/"))
             parts["iteration"] = parts["update"] + parts["collect"] + parts["bookkeeping"]
+            parts["wall"] = m["collect_s"] + m["update_s"]
             rows[name].append(parts)
-    return {name: {k: median([r.get(k, 0.0) for r in rs]) for k, _ in PARTS} for name, rs in rows.items()}
+    return {name: {k: median([r.get(k, 0.0) for r in rs]) for k in [k for k, _ in PARTS] + ["wall"]}
+            for name, rs in rows.items()}
 
 
 def _time(fn, reps: int) -> float:
@@ -340,10 +342,8 @@ def run_profile(task, cfg, a) -> None:
     for key, label in PARTS:
         b, f = parts["before"][key], parts["after"][key]
         print(f"{label:<40} {b:>9.3f} {f:>9.3f} {f / b if b > 0 else float('nan'):>12.2f}")
-    if a.clock == "wall":
-        for name, tr in trainers.items():
-            p = parts[name]
-            print(f"{name}: training {batch_n / p['iteration']:.0f} steps/s, collection {batch_n / p['collect']:.0f} steps/s")
+    b, f = batch_n / parts["before"]["wall"], batch_n / parts["after"]["wall"]
+    print(f"training, wall clock: before {b:.0f} steps/s, after {f:.0f} steps/s: {f / b:.2f}×")
 
     new = trainers["after"]
     data = next(new._iterator)  # one more batch, advantages for a real minibatch

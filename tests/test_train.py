@@ -196,3 +196,20 @@ def test_cpu_long_preset_splits_its_hours_as_the_cpu_preset_splits_its_minutes()
     assert cfg.stage_budget_s(0, 0.0) == pytest.approx(3.5 * 3600 / 3)
     assert cfg.stage_budget_s(1, 3.5 * 3600 / 3) == pytest.approx(3.5 * 3600 * 2 / 3)
     assert build_config("cpu-long", ["hours=2"], None, None).hours == 2
+
+
+def test_collector_processes_leave_the_torch_threads_as_they_were():
+    """TorchRL's multi-process collectors change this process's torch threads on start and shutdown."""
+    from semloco.rl.ppo import PPOTrainer
+
+    cfg = build_config("smoke", TINY + ["workers=2"], None, 0)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        trainer = PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, workers=2)
+        assert torch.get_num_threads() == 1
+        trainer.iteration()
+        trainer.close()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -300,6 +300,8 @@ class PPOTrainer:
         # Asynchronous: the learner trains while the workers step, so it keeps a core of its own.
         tasks = worker_tasks(self.task, self.workers, reserve=1 if self.async_collection else 0)
         factories = [partial(make_env, t) for t in tasks]
+        # num_threads: TorchRL would otherwise give this process (cores - workers) torch threads
+        common["num_threads"] = torch.get_num_threads()
         if self.async_collection:
             return MultiAsyncCollector(factories, self.policy, **common)
         return MultiSyncCollector(factories, self.policy, **common)
@@ -482,7 +484,11 @@ class PPOTrainer:
         torch.set_rng_state(state["torch_rng"])
 
     def close(self) -> None:
+        threads = torch.get_num_threads()
         self.collector.shutdown()
+        # A multi-process collector's shutdown raises this process's torch threads (to the cores'
+        # count): several times slower updates when other jobs share the cores.
+        torch.set_num_threads(threads)
 
 
 def worker_tasks(task: TaskConfig, workers: int, reserve: int = 0) -> list[TaskConfig]:
