@@ -208,3 +208,26 @@ def _unique_params(params):
             seen.add(id(p))
             out.append(p)
     return out
+
+
+def test_trajectory_episodes_join_batches_by_trajectory_id():
+    """The asynchronous collector's batches: an episode's return and length summed across batches
+    by its trajectory id, whichever process a batch came from."""
+    from semloco.rl.ppo import TrajectoryEpisodes
+
+    tr = TrajectoryEpisodes()
+    b = lambda x: torch.tensor(x, dtype=torch.bool)  # noqa: E731
+    # batch 1 (process A: trajectories 0, 1), 3 steps; trajectory 0 ends (falls) at step 1, 7 follows
+    tr.update(torch.tensor([[1.0, 2.0, 3.0], [1.0, 1.0, 1.0]]), b([[0, 1, 0], [0, 0, 0]]), b([[0, 1, 0], [0, 0, 0]]),
+              torch.tensor([[0, 0, 7], [1, 1, 1]]))
+    # batch 2 (process B: trajectory 2) in between
+    tr.update(torch.tensor([[5.0, 5.0]]), b([[0, 1]]), b([[0, 0]]), torch.tensor([[2, 2]]))
+    # batch 3 (process A again): trajectory 1 times out at its second step
+    tr.update(torch.tensor([[4.0, 4.0], [2.0, 2.0]]), b([[0, 0], [0, 1]]), b([[0, 0], [0, 0]]),
+              torch.tensor([[7, 7], [1, 1]]))
+    out = tr.pop()
+    assert out["episodes"] == 3
+    assert out["episode_return"] == pytest.approx((3.0 + 10.0 + 7.0) / 3)
+    assert out["episode_length"] == pytest.approx((2 + 2 + 5) / 3)
+    assert out["fall_rate"] == pytest.approx(1 / 3)
+    assert tr.running == {7: (11.0, 3.0)}

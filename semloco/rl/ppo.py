@@ -1,12 +1,13 @@
 """PPO on the Go2 task with TorchRL: collector, GAE, ClipPPOLoss, KL-adaptive learning rate.
 
 One :class:`PPOTrainer` owns the env, the networks, the optimiser and the collector of a training
-stage and runs :meth:`PPOTrainer.iteration`: collect ``N × T`` steps, compute advantages (GAE,
-bootstrapping from the value of the true next state at a time-out, not at a termination), run
-``epochs × minibatches`` clipped-PPO updates with the velocity estimator's regression loss, adapt
-the learning rate to the measured KL, then update the observation normalisers. Every quantity it
-logs is in the returned metrics (approx-KL, clip fraction, explained variance, steps/s, every
-reward term, episode statistics, curricula).
+stage and runs :meth:`PPOTrainer.iteration`: collect ``N × T`` steps, compute advantages
+(:class:`Advantage`: GAE, bootstrapping from the value of the true next state at a time-out, not
+at a termination, one critic pass per distinct state), run ``epochs × minibatches`` clipped-PPO
+updates with the velocity estimator's regression loss (:class:`SemLocoPPOLoss`), adapt the learning
+rate to the measured KL, then update the observation normalisers. Every quantity it logs is in the
+returned metrics (approx-KL, clip fraction, explained variance, steps/s, every reward term, episode
+statistics, curricula, the seconds of each part of the iteration).
 """
 
 from __future__ import annotations
