@@ -100,7 +100,8 @@ def liftoff_targets(target_xy: torch.Tensor, command: torch.Tensor, frequency: t
 def check_sampled(kin: Go2Kinematics, states: dict, planner: FootholdPlannerConfig) -> dict:
     """Plan every state, check touchdown and lift-off reachability of each target."""
     raibert = raibert_points(states)
-    plan = search_footholds(raibert, states["pose"], states["boxes"], states["valid"],
+    reach = planner.reach_check(states["base_height"], states["command"], states["duty"] / states["frequency"])
+    plan = search_footholds(raibert, states["pose"], states["boxes"], states["valid"], reach=reach,
                             **planner.search_kwargs())
     height = states["base_height"]
     touchdown = kin.reachable(kin.heading_targets_to_base(plan.target, height), base_height=height)

@@ -111,7 +111,7 @@ def test_no_obstacle_keeps_the_raibert_points():
 def test_box_on_the_raibert_point_shortens_the_stride_first():
     p = raibert((0.4, 0.0, 0.0))                               # FL at (0.3, 0.14)
     boxes = boxes_of(around(p[0], 0.01, 0.01))                 # dilated: ±0.032 m
-    res = search_footholds(p, torch.zeros(3), *boxes)
+    res = search_footholds(p, torch.zeros(3), *boxes, margin=0.0)
     # Δx ∈ {-0.02, 0, 0.02} collide; Δx = -0.04 costs 0.5·0.04 = 0.02, less than any Δy ≠ 0.
     torch.testing.assert_close(res.target[0], torch.tensor([0.26, 0.14]))
     torch.testing.assert_close(res.cost, torch.tensor([0.02, 0.0, 0.0, 0.0]))
@@ -123,7 +123,7 @@ def test_box_on_the_raibert_point_with_a_yawed_base():
     pose = torch.tensor([1.0, -2.0, 0.7])
     p = raibert((0.4, 0.0, 0.0))
     world = heading_to_world(p, pose)
-    res = search_footholds(p, pose, *boxes_of(around(world[0], 0.01, 0.01)))
+    res = search_footholds(p, pose, *boxes_of(around(world[0], 0.01, 0.01)), margin=0.0)
     # In world, Δx = -0.04 moves by (-0.0306, -0.0258): still within the dilated ±0.032 box;
     # Δx = -0.06 moves by (-0.0459, -0.0387): free, cost 0.5·0.06 = 0.03.
     torch.testing.assert_close(res.target[0], torch.tensor([0.24, 0.14]))
@@ -134,7 +134,7 @@ def test_forward_step_is_preferred_to_a_sideways_one():
     p = raibert((0.4, 0.0, 0.0))
     # A box behind and over the Raibert point: the stride can only be lengthened or moved aside.
     x, y = p[0].tolist()
-    res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.2, y - 0.01, x + 0.01, y + 0.01)))
+    res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.2, y - 0.01, x + 0.01, y + 0.01)), margin=0.0)
     torch.testing.assert_close(res.target[0], torch.tensor([x + 0.04, y]))  # +0.032 edge → +0.04
     torch.testing.assert_close(res.cost[0], torch.tensor(0.04))
 
@@ -143,7 +143,7 @@ def test_long_obstacle_across_the_stride_forces_a_sideways_step_outward():
     p = raibert((0.4, 0.0, 0.0))
     cable_fl = around(p[0], 0.3, 0.005)                        # along x, dilated ±0.027 in y
     cable_fr = around(p[1], 0.3, 0.005)
-    res = search_footholds(p, torch.zeros(3), *boxes_of(cable_fl, cable_fr))
+    res = search_footholds(p, torch.zeros(3), *boxes_of(cable_fl, cable_fr), margin=0.0)
     # Δy = ±0.04 tie (cost 0.4): equal distance, so the outward side wins (left leg +y, right -y).
     torch.testing.assert_close(res.target[0], p[0] + torch.tensor([0.0, 0.04]))
     torch.testing.assert_close(res.target[1], p[1] + torch.tensor([0.0, -0.04]))
@@ -157,10 +157,10 @@ def test_ties_go_to_the_candidate_nearest_the_raibert_point():
     # Δx = +0.02 (cost 0.02) and Δx = -0.04 (cost 0.02) tie: the nearer, +0.02, wins.
     x, y = p[0].tolist()
     res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.03, y - 0.01, x - 0.023, y + 0.01)),
-                           foot_radius=0.0)
+                           foot_radius=0.0, margin=0.0)
     assert res.cost[0] == 0.0                                  # centre still free
     res = search_footholds(p, torch.zeros(3), *boxes_of((x - 0.025, y - 0.01, x + 0.005, y + 0.01)),
-                           foot_radius=0.0)
+                           foot_radius=0.0, margin=0.0)
     # Blocked: Δx ∈ {-0.02, 0}. Candidates of cost 0.02: Δx = +0.02 (1 step) and -0.04 (2 steps).
     torch.testing.assert_close(res.target[0], torch.tensor([x + 0.02, y]))
     torch.testing.assert_close(res.cost[0], torch.tensor(0.02))
@@ -280,13 +280,13 @@ def far_legs(fl_xy):
 def test_map_search_matches_hand_values_and_the_box_search():
     p = far_legs((0.275, 0.125))                               # the centre of cell (20, 14)
     grid = map_with([(20, 14)])                                # cell x ∈ [0.25, 0.30], y ∈ [0.10, 0.15]
-    res = search_footholds_on_map(p, grid, threshold=0.5)
+    res = search_footholds_on_map(p, grid, threshold=0.5, margin=0.0)
     # The foot square (±0.022) overlaps the cell for |Δx| < 0.047: Δx = -0.06 is the cheapest.
     torch.testing.assert_close(res.target[0], torch.tensor([0.215, 0.125]))
     torch.testing.assert_close(res.cost, torch.tensor([0.03, 0.0, 0.0, 0.0]))
-    boxed = search_footholds(p, torch.zeros(3), *boxes_of((0.25, 0.10, 0.30, 0.15)))
+    boxed = search_footholds(p, torch.zeros(3), *boxes_of((0.25, 0.10, 0.30, 0.15)), margin=0.0)
     torch.testing.assert_close(boxed.target, res.target)
-    bare_point = search_footholds_on_map(p, grid, threshold=0.5, foot_radius=0.0)
+    bare_point = search_footholds_on_map(p, grid, threshold=0.5, foot_radius=0.0, margin=0.0)
     torch.testing.assert_close(bare_point.target[0], torch.tensor([0.235, 0.125]))
 
 
@@ -363,3 +363,114 @@ def test_mismatched_shapes_raise_clear_errors():
         search_footholds(p, torch.zeros(3), *NO_BOX, foot_radius=-0.01)
     with pytest.raises(ValueError, match="w_y"):
         search_footholds(p, torch.zeros(3), *NO_BOX, w_y=-1.0)
+
+
+# ------------------------------------------------------------------------------------ safety margin
+def _box_distance(points, boxes, valid):
+    """Euclidean distance ``[N, 4]`` from each point ``[N, 4, 2]`` (world) to its nearest valid box."""
+    lo, hi = boxes[:, None, :, :2], boxes[:, None, :, 2:]
+    gap = (points[:, :, None, :] - torch.maximum(torch.minimum(points[:, :, None, :], hi), lo)).norm(dim=-1)
+    return torch.where(valid[:, None, :], gap, torch.full_like(gap, math.inf)).amin(-1)
+
+
+def test_a_box_inside_the_margin_moves_the_target_clear_of_it():
+    p = raibert((0.4, 0.0, 0.0))                               # FL at (0.3, 0.14)
+    box = boxes_of((0.332, 0.12, 0.40, 0.16))                  # 3.2 cm ahead: outside the foot radius
+    bare = search_footholds(p, torch.zeros(3), *box, margin=0.0)
+    torch.testing.assert_close(bare.target, p)                 # the radius alone leaves it where it is
+    res = search_footholds(p, torch.zeros(3), *box, margin=0.028)
+    # dilated by 0.05: x ≥ 0.282 collides, so Δx = -0.02 (x = 0.28, cost 0.5·0.02) is the cheapest
+    torch.testing.assert_close(res.target[0], torch.tensor([0.28, 0.14]))
+    torch.testing.assert_close(res.cost, torch.tensor([0.01, 0.0, 0.0, 0.0]))
+    assert 0.332 - float(res.target[0, 0]) >= 0.05 and res.safe.all()
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.018, 0.028])
+def test_every_safe_target_keeps_the_foot_radius_plus_margin_from_every_box(margin):
+    generator = torch.Generator().manual_seed(5)
+    p, pose, boxes, valid = random_scene(400, generator)
+    res = search_footholds(p, pose, boxes, valid, margin=margin)
+    clearance = _box_distance(heading_to_world(res.target, pose), boxes, valid)
+    assert res.safe.float().mean() > 0.5 and (res.cost > 0).float().mean() > 0.1   # the scene matters
+    assert (clearance[res.safe] >= 0.022 + margin - 1e-9).all()
+
+
+# ------------------------------------------------------------------------------------ reach veto
+def _table_without(points_xy, radius=0.011):
+    """A reach table where every cell is reachable except those within ``radius`` of the given
+    heading-frame points ``[4, 2]`` (one per leg)."""
+    from semloco.planning.reach import ReachTable
+
+    step = 0.005
+    xs = torch.arange(-0.6, 0.6, step) + 0.5 * step
+    ys = torch.arange(-0.45, 0.45, step) + 0.5 * step
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    centre = torch.stack([gx, gy], -1)                                        # [X, Y, 2]
+    blocked = (centre[None] - points_xy[:, None, None, :]).norm(dim=-1) < radius  # [4, X, Y]
+    cells = (~blocked)[:, None].expand(4, 2, *blocked.shape[1:]).clone()
+    return ReachTable(cells, -0.6, -0.45, 0.2, step, 0.1)
+
+
+def test_an_unreachable_raibert_point_is_replaced_by_the_cheapest_reachable_candidate():
+    from semloco.planning import ReachCheck
+
+    p = raibert((0.4, 0.0, 0.0))
+    reach = ReachCheck(_table_without(p), base_height=0.25)
+    res = search_footholds(p, torch.zeros(3), *NO_BOX, margin=0.0, reach=reach)
+    # the four neighbours at ±0.02 are outside the blocked disk; Δx = -0.02 costs 0.01, the least
+    torch.testing.assert_close(res.target, p + torch.tensor([-0.02, 0.0]))
+    torch.testing.assert_close(res.cost, torch.full((4,), 0.01))
+    assert res.safe.all()
+
+
+def test_a_reachable_collision_beats_an_unreachable_free_candidate_and_is_unsafe():
+    from semloco.planning import ReachCheck
+    from semloco.planning.reach import ReachTable
+
+    p = raibert((0.4, 0.0, 0.0))
+    only = torch.zeros(4, 2, 240, 180, dtype=torch.bool)          # 5 mm cells, nothing reachable ...
+    i, j = (int(torch.floor((p[0, k] - lo) / 0.005)) for k, lo in ((0, -0.6), (1, -0.45)))
+    only[0, :, i, j] = True                                       # ... but FL's Raibert point
+    reach = ReachCheck(ReachTable(only, -0.6, -0.45, 0.2, 0.005, 0.1), base_height=0.25)
+    box = boxes_of(around(p[0], 0.01, 0.01))
+    res = search_footholds(p, torch.zeros(3), *box, margin=0.0, reach=reach)
+    torch.testing.assert_close(res.target[0], p[0])               # reachable, though it collides
+    assert res.safe.tolist() == [False, False, False, False]      # FL collides, the others are out of reach
+    torch.testing.assert_close(res.cost, torch.tensor([1000.0, 1000.0, 1000.0, 1000.0]))
+
+
+@pytest.mark.parametrize("method", ["culled", "dense"])
+def test_an_unreachable_candidate_is_never_chosen_while_a_reachable_one_exists(method):
+    from semloco.planning import ReachCheck
+    from semloco.planning.reach import load_reach_table
+
+    generator = torch.Generator().manual_seed(3)
+    p, pose, boxes, valid = random_scene(300, generator)
+    p = p * 1.6                                                   # far strides: some candidates out of reach
+    height = 0.22 + 0.1 * torch.rand(300, generator=generator, dtype=torch.float64)
+    table = load_reach_table()
+    res = search_footholds(p, pose, boxes, valid, method=method, reach=ReachCheck(table, height))
+    plain = search_footholds(p, pose, boxes, valid, method=method)
+    chosen_ok = table.lookup(res.target[..., None, :], height)[..., 0]
+    assert (~table.lookup(plain.target[..., None, :], height)[..., 0]).any()   # the veto has work to do
+    assert chosen_ok[res.safe].all() and (res.cost < 1000).sum() == res.safe.sum()
+    offsets = torch.stack(torch.meshgrid(*(torch.arange(-6, 7, dtype=torch.float64) * 0.02,) * 2,
+                                         indexing="ij"), -1).reshape(-1, 2)
+    any_ok = table.lookup(p[..., None, :] + offsets, height).any(-1)
+    assert chosen_ok[any_ok].all()                                # never unreachable when avoidable
+
+
+def test_the_reach_table_never_calls_reachable_what_the_leg_ik_cannot_reach():
+    from semloco.kinematics import Go2Kinematics
+    from semloco.planning.reach import load_reach_table
+
+    generator = torch.Generator().manual_seed(2)
+    kin, table = Go2Kinematics(), load_reach_table()
+    xy = torch.rand(4000, 4, 2, generator=generator, dtype=torch.float64) * torch.tensor([1.1, 0.8]) \
+        - torch.tensor([0.55, 0.4])
+    height = 0.2 + 0.16 * torch.rand(4000, generator=generator, dtype=torch.float64)
+    says = table.lookup(xy[..., None, :], height)[..., 0]
+    ik = kin.reachable(kin.heading_targets_to_base(xy, height), base_height=height).mask
+    assert says.float().mean() > 0.15                             # the table covers the legs' reach
+    assert not (says & ~ik).any()                                 # and never more
+    assert (ik & ~says).float().mean() < 0.05                     # conservative by about a cell

@@ -10,15 +10,26 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import torch
 
-from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE, wrap_angle
+from semloco.geometry import (
+    MAP_RESOLUTION,
+    MAP_SHAPE,
+    MAP_X_RANGE,
+    MAP_Y_RANGE,
+    world_to_heading,
+    wrap_angle,
+)
 from semloco.robot import FOOT_RADIUS, LEG_SIGN_Y, NUM_LEGS
 
-DEFAULT_GRID_SIZE = 9
+if TYPE_CHECKING:
+    from semloco.planning.reach import ReachTable
+
+DEFAULT_GRID_SIZE = 13
 DEFAULT_RESOLUTION = 0.02
+DEFAULT_SAFETY_MARGIN = 0.028
 DEFAULT_W_X_FORWARD = 1.0
 DEFAULT_W_X_BACKWARD = 0.5
 DEFAULT_W_Y = 10.0
@@ -33,8 +44,23 @@ class FootholdSearch(NamedTuple):
     cost: torch.Tensor
     """``[..., 4]`` its cost J (directional deviation + collision penalty)."""
     safe: torch.Tensor
-    """``[..., 4]`` bool, the chosen foothold is collision-free (False iff every candidate
-    collides, as long as ``w_collision`` exceeds the largest directional cost on the grid)."""
+    """``[..., 4]`` bool, the chosen foothold is collision-free and reachable (False iff every
+    candidate collides or is out of the leg's reach, as long as ``w_collision`` exceeds the
+    largest directional cost on the grid)."""
+
+
+class ReachCheck(NamedTuple):
+    """The reachability veto of a search: candidates a leg cannot reach are never chosen while a
+    reachable one exists (:mod:`semloco.planning.reach`)."""
+
+    table: "ReachTable"
+    """Reachable-region table per leg (:func:`semloco.planning.reach.load_reach_table`)."""
+    base_height: torch.Tensor | float
+    """Base height above the floor at touchdown (and lift-off), scalar, ``[...]`` or ``[..., 4]`` (m)."""
+    liftoff_pose: torch.Tensor | None = None
+    """Pose ``(x, y, yaw)`` of the base at the foot's lift-off, in the heading frame of its touchdown
+    pose, ``[..., 3]`` or ``[..., 4, 3]``: the candidate must stay reachable through the stance.
+    ``None`` checks the touchdown only."""
 
 
 # ---------------------------------------------------------------------------- Raibert heuristic
@@ -247,7 +273,8 @@ def _table(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, d
                             float(w_y), float(w_collision), dtype, device)
 
 
-def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius):
+def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius,
+                margin=0.0):
     if isinstance(grid_size, bool) or not isinstance(grid_size, int):
         raise ValueError(f"grid_size must be an odd int >= 1, got {grid_size!r}")
     if grid_size < 1 or grid_size % 2 == 0:
@@ -261,6 +288,13 @@ def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collisi
             raise ValueError(f"{name} must be a finite value >= 0, got {value}")
     if not (math.isfinite(foot_radius) and foot_radius >= 0):
         raise ValueError(f"foot_radius must be a finite value >= 0 (m), got {foot_radius}")
+    if not (math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a finite value >= 0 (m), got {margin}")
+
+
+def _check_finite(name: str, value: torch.Tensor) -> None:
+    if not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
 
 
 def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -274,17 +308,49 @@ def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Ten
 
 
 def _select(raibert: torch.Tensor, table: _CandidateTable, collision: torch.Tensor,
-            batch: torch.Size) -> FootholdSearch:
-    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order."""
+            batch: torch.Size, unreachable: torch.Tensor | None = None,
+            w_collision: float = 0.0) -> FootholdSearch:
+    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order.
+    ``unreachable [B, 4, C]`` (bool) ranks a candidate after every reachable one; a vetoed
+    choice (no reachable candidate at all) costs ``w_collision`` more and is not safe."""
+    outcomes = 2 * table.offsets.shape[0]
     key = collision * table.key_delta + table.key_free                            # [B, 4, C]
-    leg_start = torch.arange(0, 2 * NUM_LEGS * table.offsets.shape[0], 2 * table.offsets.shape[0],
-                             device=raibert.device)
-    best = (key.amin(dim=-1) + leg_start).view(-1)                                # [B·4]
+    if unreachable is not None:
+        key = key + unreachable * outcomes
+    leg_start = torch.arange(0, NUM_LEGS * outcomes, outcomes, device=raibert.device)
+    raw = key.amin(dim=-1)                                                        # [B, 4]
+    best = (raw % outcomes + leg_start).view(-1)                                  # [B·4]
+    vetoed = (raw >= outcomes).view(-1)
     target = raibert + table.offsets[table.by_key_grid[best]].view(-1, NUM_LEGS, 2)
-    cost = table.by_key_cost[best]
-    safe = ~table.by_key_collides[best]
+    cost = table.by_key_cost[best] + vetoed * w_collision
+    safe = ~table.by_key_collides[best] & ~vetoed
     return FootholdSearch(target.reshape(*batch, NUM_LEGS, 2), cost.reshape(*batch, NUM_LEGS),
                           safe.reshape(*batch, NUM_LEGS))
+
+
+def _unreachable(raibert: torch.Tensor, offsets: torch.Tensor, reach: ReachCheck | None,
+                 batch: torch.Size) -> torch.Tensor | None:
+    """``[B, 4, C]`` bool: candidates ``raibert [B, 4, 2] + offsets [C, 2]`` (heading frame of each
+    leg's pose) that the leg cannot reach at touchdown or, when given, at lift-off."""
+    if reach is None:
+        return None
+    if not isinstance(reach, ReachCheck):
+        raise ValueError(f"reach must be a ReachCheck or None, got {type(reach).__name__}")
+    num = raibert.shape[0]
+    height = torch.as_tensor(reach.base_height, dtype=raibert.dtype, device=raibert.device)
+    if height.shape not in ((), batch, (*batch, NUM_LEGS)):
+        raise ValueError(f"reach.base_height must be a scalar or have shape {tuple(batch)} or "
+                         f"{(*batch, NUM_LEGS)}, got {tuple(height.shape)}")
+    height = (height[..., None] if height.shape == batch else height).expand(*batch, NUM_LEGS)
+    _check_finite("reach.base_height", height)
+    height = height.reshape(num, NUM_LEGS)
+    candidates = raibert[:, :, None, :] + offsets                                 # [B, 4, C, 2]
+    out = ~reach.table.lookup(candidates, height)
+    if reach.liftoff_pose is not None:
+        lift = _per_leg_pose("reach.liftoff_pose", reach.liftoff_pose.to(raibert.dtype), batch)
+        _check_finite("reach.liftoff_pose", lift)
+        out |= ~reach.table.lookup(world_to_heading(candidates, lift), height)
+    return out
 
 
 def _grid_world(pose: torch.Tensor, raibert: torch.Tensor
@@ -314,15 +380,21 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                      w_x_forward: float = DEFAULT_W_X_FORWARD,
                      w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                      w_collision: float = DEFAULT_W_COLLISION, foot_radius: float = FOOT_RADIUS,
+                     margin: float = DEFAULT_SAFETY_MARGIN, reach: ReachCheck | None = None,
                      method: Literal["auto", "culled", "dense"] = "auto") -> FootholdSearch:
     """Refine Raibert footholds by an M×M grid search against world obstacle boxes.
 
     Each leg's candidates are ``P + (a·r, b·r)``, ``a, b ∈ {-(M-1)/2 … (M-1)/2}``, in the heading
     frame of ``base_pose``; each is moved to the world and tested against the valid boxes dilated
-    by ``foot_radius`` (boundary included). Cost
+    by ``foot_radius + margin`` (boundary included). Cost
     ``J = w_x⁺·max(Δx, 0) + w_x⁻·max(-Δx, 0) + w_y·|Δy| + w_col·collision``; the argmin wins. Ties
     go to a collision-free candidate, then to the one nearest the Raibert point, then to the
-    outward lateral step, then to the backward one.
+    outward lateral step, then to the backward one. With ``reach``, candidates the leg cannot reach
+    are vetoed: ranked after every reachable candidate, colliding or not.
+
+    Because every step away from the Raibert point costs, the argmin of an avoidance lands on the
+    dilated boundary: ``margin`` is the room left for the tracking error of whoever steps there
+    (a target chosen safe lies at least ``foot_radius + margin`` from every box).
 
     Args:
         raibert_xy: ``[..., 4, 2]`` Raibert footholds, heading frame (m).
@@ -330,6 +402,8 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
             one pose per leg (e.g. each foot's predicted touchdown pose).
         boxes: ``[..., K, 4]`` world AABBs ``(x_min, y_min, x_max, y_max)`` (m).
         box_valid: ``[..., K]`` bool.
+        foot_radius, margin: the boxes are dilated by their sum (m).
+        reach: the reachability veto (:class:`ReachCheck`), or None.
         method: ``"culled"`` tests only the boxes near each leg's grid, one interval per grid
             row (fast for many envs); ``"dense"`` tests every candidate against every box (the
             reference, and faster for a handful of envs); ``"auto"`` picks by size. All exact.
@@ -338,7 +412,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         :class:`FootholdSearch` with ``target [..., 4, 2]`` (heading frame of the leg's pose),
         ``cost [..., 4]``, ``safe [..., 4]``.
     """
-    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius)
+    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius, margin)
     _check_legs_xy("raibert_xy", raibert_xy)
     batch = raibert_xy.shape[:-2]
     _check_boxes(boxes, box_valid)
@@ -358,19 +432,21 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         tests = raibert.shape[0] * NUM_LEGS * grid_size**2 * flat_boxes.shape[1]
         method = "dense" if tests < _DENSE_BELOW else "culled"
     num_boxes = flat_boxes.shape[1]
+    dilation = foot_radius + margin
     if method == "dense":
         def collide(e):
             world = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
-            hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], foot_radius)
+            hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], dilation)
             return hit.view(-1, NUM_LEGS, grid_size**2)
         per_env, budget = NUM_LEGS * grid_size**2 * num_boxes, _DENSE_CHUNK
     else:
         def collide(e):
             return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
-                                          foot_radius, grid_size, resolution)
+                                          dilation, grid_size, resolution)
         per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
     collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
-    return _select(raibert, table, collision, batch)
+    unreachable = _unreachable(raibert, table.offsets, reach, batch)
+    return _select(raibert, table, collision, batch, unreachable, w_collision)
 
 
 # Elements of the largest temporary per chunk of envs, measured on a 2-core CPU: the map
@@ -459,7 +535,8 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
                             w_x_forward: float = DEFAULT_W_X_FORWARD,
                             w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                             w_collision: float = DEFAULT_W_COLLISION,
-                            foot_radius: float = FOOT_RADIUS) -> FootholdSearch:
+                            foot_radius: float = FOOT_RADIUS, margin: float = DEFAULT_SAFETY_MARGIN,
+                            reach: ReachCheck | None = None) -> FootholdSearch:
     """The grid search of :func:`search_footholds` against a map instead of boxes.
 
     Cells with ``grid_map > threshold`` are obstacles (see :func:`map_collisions`): pass the
@@ -473,11 +550,13 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
         frame_pose: pose of F relative to the map frame, ``[..., 3]`` or ``[..., 4, 3]`` (e.g. each
             foot's predicted touchdown pose in the current heading frame); ``None``: F is the map
             frame.
+        foot_radius, margin: obstacle cells are dilated by their sum (m).
+        reach: the reachability veto (:class:`ReachCheck`, poses relative to F), or None.
 
     Returns:
         :class:`FootholdSearch`, target in frame F.
     """
-    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius)
+    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius, margin)
     _check_legs_xy("raibert_xy", raibert_xy)
     batch = raibert_xy.shape[:-2]
     if grid_map.shape != (*batch, *MAP_SHAPE):
@@ -500,11 +579,12 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
     def collide(e):
         cells = _offsets_to_world(centre_cells[e], c[e], s[e], offsets_cells)    # [b, 4, C, 2]
         hit = _map_hits(cells[..., 0].flatten(1), cells[..., 1].flatten(1), maps[e], threshold,
-                        foot_radius)
+                        foot_radius + margin)
         return hit.view(-1, NUM_LEGS, grid_size**2)
 
     collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2, _MAP_CHUNK)
-    return _select(raibert, table, collision, batch)
+    unreachable = _unreachable(raibert, table.offsets, reach, batch)
+    return _select(raibert, table, collision, batch, unreachable, w_collision)
 
 
 # ---------------------------------------------------------------------------- input checks

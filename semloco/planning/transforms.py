@@ -20,10 +20,12 @@ from semloco.geometry import MAP_SHAPE, heading_to_world, rotate_2d, world_to_he
 from semloco.planning.footholds import (
     DEFAULT_GRID_SIZE,
     DEFAULT_RESOLUTION,
+    DEFAULT_SAFETY_MARGIN,
     DEFAULT_W_COLLISION,
     DEFAULT_W_X_BACKWARD,
     DEFAULT_W_X_FORWARD,
     DEFAULT_W_Y,
+    ReachCheck,
     _check_grid,
     elevation_above_ground,
     predict_base_pose,
@@ -51,6 +53,7 @@ from semloco.planning.gait import (
     swing_progress,
     time_to_touchdown,
 )
+from semloco.planning.reach import load_reach_table
 from semloco.robot import FOOT_RADIUS, NUM_LEGS, POLICY_DT
 
 _SAMPLED_FIELDS = ("base_height", "swing_height", "frequency", "duty", "stance_width", "stance_length")
@@ -203,7 +206,8 @@ class FootholdPlannerConfig:
     """Configuration of :class:`FootholdPlanner` (weights of J, grid, obstacle source, holding)."""
 
     grid_size: int = DEFAULT_GRID_SIZE
-    """Candidates per side M (odd). 9 × 0.02 m spans ±0.08 m around the Raibert point."""
+    """Candidates per side M (odd). 13 × 0.02 m spans ±0.12 m around the Raibert point (chosen
+    with the margin by ``analysis/planner_margin.py``, ``docs/planning.md``)."""
     resolution: float = DEFAULT_RESOLUTION
     """Candidate spacing (m)."""
     w_x_forward: float = DEFAULT_W_X_FORWARD
@@ -211,7 +215,14 @@ class FootholdPlannerConfig:
     w_y: float = DEFAULT_W_Y
     w_collision: float = DEFAULT_W_COLLISION
     foot_radius: float = FOOT_RADIUS
-    """Dilation of every obstacle (m)."""
+    """Foot radius (m): every obstacle is dilated by it plus ``safety_margin``."""
+    safety_margin: float = DEFAULT_SAFETY_MARGIN
+    """Room for tracking error beyond the foot radius (m): a safe target lies at least
+    ``foot_radius + safety_margin`` from every obstacle (the argmin of J sits on that boundary)."""
+    reach_veto: bool = True
+    """Never choose a candidate the leg cannot reach, at touchdown (base at the behaviour's
+    height, level) or at lift-off (after the stance time at the command): the reachable-region
+    table of :mod:`semloco.planning.reach`."""
     source: Literal["boxes", "semantic_map", "elevation_map"] = "boxes"
     """Obstacles from ``keys.OBSTACLE_AABB`` (simulation truth), or from ``keys.MAPS``: the
     semantic channel (what a deployed robot has) or the elevation channel (the ablation)."""
@@ -231,7 +242,7 @@ class FootholdPlannerConfig:
 
     def __post_init__(self):
         _check_grid(self.grid_size, self.resolution, self.w_x_forward, self.w_x_backward,
-                    self.w_y, self.w_collision, self.foot_radius)
+                    self.w_y, self.w_collision, self.foot_radius, self.safety_margin)
         if self.source not in ("boxes", "semantic_map", "elevation_map"):
             raise ValueError(f"source must be 'boxes', 'semantic_map' or 'elevation_map', "
                              f"got {self.source!r}")
@@ -242,7 +253,17 @@ class FootholdPlannerConfig:
         """Keyword arguments shared by the two search functions."""
         names = ("grid_size", "resolution", "w_x_forward", "w_x_backward", "w_y", "w_collision",
                  "foot_radius")
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        return {**kwargs, "margin": self.safety_margin}
+
+    def reach_check(self, base_height: torch.Tensor, command: torch.Tensor,
+                    stance_time: torch.Tensor) -> ReachCheck | None:
+        """The search's reachability veto (None when ``reach_veto`` is off): touchdown at
+        ``base_height [...]``, lift-off after ``command [..., 3]`` for ``stance_time [...]`` (s)."""
+        if not self.reach_veto:
+            return None
+        liftoff = predict_base_pose(torch.zeros_like(command), command, stance_time)
+        return ReachCheck(load_reach_table(), base_height, liftoff)
 
 
 class FootholdPlanner(Transform):
@@ -296,9 +317,11 @@ class FootholdPlanner(Transform):
         else:
             horizon = torch.zeros(raibert.shape[:-1], dtype=base_pose.dtype, device=base_pose.device)
         touchdown = predict_base_pose(base_pose[..., None, :], command[..., None, :], horizon)
+        reach = cfg.reach_check(b.base_height, command, b.duty / b.frequency)
         if cfg.source == "boxes":
             result = search_footholds(raibert, touchdown, _get(tensordict, keys.OBSTACLE_AABB),
-                                      _get(tensordict, keys.OBSTACLE_VALID), **cfg.search_kwargs())
+                                      _get(tensordict, keys.OBSTACLE_VALID), reach=reach,
+                                      **cfg.search_kwargs())
             world = touchdown[..., :2] + rotate_2d(result.target, touchdown[..., 2])
             return world, result.safe
         maps = _get(tensordict, keys.MAPS).to(base_pose.dtype)
@@ -315,7 +338,7 @@ class FootholdPlanner(Transform):
         relative = torch.cat([world_to_heading(touchdown[..., :2], map_pose),
                               touchdown[..., 2:] - map_pose[..., None, 2:]], dim=-1)
         result = search_footholds_on_map(raibert, grid_map, threshold=threshold,
-                                         frame_pose=relative, **cfg.search_kwargs())
+                                         frame_pose=relative, reach=reach, **cfg.search_kwargs())
         in_map_frame = relative[..., :2] + rotate_2d(result.target, relative[..., 2])
         return heading_to_world(in_map_frame, map_pose), result.safe
 
