@@ -12,6 +12,7 @@ from semloco import keys, robot
 from semloco.envs import EnvConfig, Go2Env
 from semloco.geometry import quat_to_rpy, wrap_angle
 from semloco.planning import foot_phases, raibert_footholds, swing_mask
+from semloco.planning.transforms import FootholdPlannerConfig
 from semloco.scripted import ScriptedWalk, ScriptedWalkConfig, make_scripted_env
 
 
@@ -243,8 +244,9 @@ def test_follows_the_planner_among_virtual_obstacles():
     env.close()
     offsets = torch.stack(offsets)
     assert not fell.any()
-    # footholds moved off their Raibert points by the grid search, within the 9 × 2 cm grid
+    # footholds moved off their Raibert points by the grid search, within its half-width
     moved = offsets.norm(dim=-1) > 0.015
     assert moved.any()
-    assert offsets.abs().max() < 0.08 + 0.03
+    planner = FootholdPlannerConfig()
+    assert offsets.abs().max() < (planner.grid_size - 1) / 2 * planner.resolution + 0.03
     assert math.isfinite(float(offsets.sum()))
