@@ -39,6 +39,7 @@ SWING_PROGRESS = "swing_progress"      # [N, 4] phi_swing in [0, 1] (0 in stance
 FOOT_TARGET = "foot_target"            # [N, 4, 2] planned foothold, heading frame (m)
 FOOT_TARGET_WORLD = "foot_target_world"  # [N, 4, 2] planned foothold, world (m)
 FOOT_TARGET_SAFE = "foot_target_safe"  # [N, 4] bool, a collision-free candidate existed
+FOOT_RAIBERT_WORLD = "foot_raibert_world"  # [N, 4, 2] the target's Raibert point, world (m)
 MAPS = "maps"                          # [N, 2, 30, 24] (elevation, semantic) as the policy sees them
 MAPS_TRUE = "maps_true"                # [N, 2, 30, 24] ground truth (privileged critic)
 MAP_POSE = "map_pose"                  # [N, 3] world pose whose heading frame the shown maps are in

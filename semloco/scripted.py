@@ -51,10 +51,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from semloco import keys, robot
-from semloco.geometry import world_to_heading
+from semloco.geometry import heading_to_world, quat_rotate, quat_rotate_inverse, quat_to_rpy, rotate_2d, world_to_heading
 from semloco.kinematics import Go2Kinematics
 from semloco.planning import (
     WALK_DIAGONAL_SEQUENCE,
+    corridor_height,
     BehaviourParams,
     foot_phases,
     nominal_footholds,
@@ -172,9 +173,22 @@ class ScriptedWalk(TensorDictModuleBase):
         self.out_keys = ["action"]
         self.register_buffer("default_pos", robot.default_joint_pos(torch.float64), persistent=False)
         self.register_buffer("leg_inertia", self._leg_inertia(), persistent=False)
+        self.register_buffer("leg_gravity", self._leg_gravity(), persistent=False)
         self._stand_offset: torch.Tensor | None = None   # [N, 4, 2] offset of the current stance
         self._swing_offset: torch.Tensor | None = None   # [N, 4, 2] offset the swing aims at
         self._was_swing: torch.Tensor | None = None      # [N, 4]
+
+    swing_gravity_feedforward = False
+    """Add each swing leg's own gravity torque (at the default pose, base level) to its targets."""
+
+    def _leg_gravity(self) -> torch.Tensor:
+        """Joint torques ``[4, 3]`` (N·m) that hold each leg's own weight at the default pose with
+        the base level, from Pinocchio (without them the soft servo lets a swing leg sag)."""
+        model, data = self.kin.model, self.kin.data
+        q = pin.neutral(model)
+        q[7:] = robot.DEFAULT_JOINT_POS
+        return torch.tensor(pin.computeGeneralizedGravity(model, data, q)[6:], dtype=torch.float64).reshape(
+            robot.NUM_LEGS, 3)
 
     def _leg_inertia(self) -> torch.Tensor:
         """Joint-space inertia of each leg at the default pose, ``[4, 3, 3]`` (kg·m², armature
@@ -196,22 +210,26 @@ class ScriptedWalk(TensorDictModuleBase):
         return torch.stack([0.5 * c.stance_length * sx + c.stance_x_offset,
                             0.5 * c.stance_width * sy], dim=-1)
 
-    def sway_offset(self, foot_phase: torch.Tensor) -> torch.Tensor:
+    def sway_offset(self, foot_phase: torch.Tensor, feet_xy: torch.Tensor | None = None) -> torch.Tensor:
         """Base shift ``[N, 2]`` (heading frame, m) towards the support triangle of the swinging
-        foot: ``−gain/3 · Σ_i w_i P_nom,i`` (the centroid of the other three feet is ``−P_i/3``
-        for a symmetric stance), with ``w_i`` a raised-cosine window of half a cycle centred
-        ``sway_lead`` before the middle of foot i's swing. Four windows a quarter cycle apart sum
-        to one, so the shift glides from one triangle to the next."""
+        foot: ``gain · Σ_i w_i · (centroid of the feet j ≠ i)``, with ``w_i`` a raised-cosine window
+        of half a cycle centred ``sway_lead`` before the middle of foot i's swing. Four windows a
+        quarter cycle apart sum to one, so the shift glides from one triangle to the next.
+
+        ``feet_xy [N, 4, 2]`` are the feet (heading frame, relative to the base); default the
+        nominal stance, where the centroid of the other three feet is ``−P_i/3``."""
         c = self.config
         centre = 0.5 * (1.0 + c.duty) - c.sway_lead
         dist = torch.remainder(foot_phase - centre + 0.5, 1.0) - 0.5     # circular, [-0.5, 0.5)
         window = 0.5
         w = torch.where(dist.abs() < 0.5 * window,
                         0.5 + 0.5 * torch.cos(2 * torch.pi * dist / window), torch.zeros_like(dist))
-        symmetric = self.nominal_xy(foot_phase.dtype) - torch.tensor(
-            [c.stance_x_offset, 0.0], dtype=foot_phase.dtype)
+        origin = torch.tensor([c.stance_x_offset, 0.0], dtype=foot_phase.dtype)
+        feet = self.nominal_xy(foot_phase.dtype) if feet_xy is None else feet_xy.to(foot_phase.dtype)
+        rel = feet - origin
+        others = (rel.sum(-2, keepdim=True) - rel) / 3.0                   # centroid of the feet j ≠ i
         gain = torch.tensor(c.sway_gain, dtype=foot_phase.dtype)
-        return -(gain / 3.0) * (w[..., None] * symmetric).sum(-2)
+        return gain * (w[..., None] * others).sum(-2)
 
     def foot_targets(self, gait_phase: torch.Tensor, command: torch.Tensor,
                      stand_offset: torch.Tensor | None = None,
@@ -244,23 +262,30 @@ class ScriptedWalk(TensorDictModuleBase):
         z = robot.FOOT_RADIUS - c.base_height + lift
         return torch.cat([xy, z[..., None]], dim=-1), swing
 
-    def _posture(self, gait_phase, command, stand_offset, swing_offset):
-        targets, swing = self.foot_targets(gait_phase, command, stand_offset, swing_offset)
-        ik = self.kin.inverse_kinematics(targets, q_init=self.default_pos, iterations=0)
-        return ik.joint_pos.reshape(-1, robot.NUM_LEGS, 3), swing
-
     def joint_targets(self, gait_phase: torch.Tensor, command: torch.Tensor,
                       stand_offset: torch.Tensor | None = None,
                       swing_offset: torch.Tensor | None = None) -> torch.Tensor:
         """PD joint targets ``[N, 12]`` (rad) at ``gait_phase [N]`` for ``command [N, 3]``."""
+        return self.servo_targets(lambda shift: self.foot_targets(gait_phase + shift, command, stand_offset,
+                                                                  swing_offset))
+
+    def servo_targets(self, targets_at) -> torch.Tensor:
+        """PD joint targets ``[N, 12]`` (rad) for the base-frame foot targets of a gait:
+        ``targets_at(shift)`` returns the targets ``[N, 4, 3]`` and swing flags ``[N, 4]`` at the
+        gait phase ``t + shift`` (cycles); the neighbouring phases give the feed-forward terms."""
         c = self.config
-        pose = lambda phase: self._posture(phase, command, stand_offset, swing_offset)  # noqa: E731
-        q, swing = pose(gait_phase)
+
+        def pose(shift):
+            targets, swing = targets_at(shift)
+            ik = self.kin.inverse_kinematics(targets, q_init=self.default_pos, iterations=0)
+            return ik.joint_pos.reshape(-1, robot.NUM_LEGS, 3), swing
+
+        q, swing = pose(0.0)
         q_ff = q
         if c.dynamics_feedforward > 0:
             dt = robot.POLICY_DT
-            q_next, _ = pose(gait_phase + c.frequency * dt)
-            q_prev, _ = pose(gait_phase - c.frequency * dt)
+            q_next, _ = pose(c.frequency * dt)
+            q_prev, _ = pose(-c.frequency * dt)
             qd = (q_next - q_prev) / (2 * dt)
             qdd = (q_next - 2 * q + q_prev) / dt**2
             torque = (self.leg_inertia.to(q) @ qdd[..., None])[..., 0] + robot.KD * qd
@@ -272,6 +297,8 @@ class ScriptedWalk(TensorDictModuleBase):
             force[..., 2] = -c.weight_feedforward * self.kin.total_mass * GRAVITY * share
             jac = self.kin.leg_jacobians(q.flatten(-2))                   # [N, 4, 3, 3]
             q_ff = q_ff + (jac.transpose(-1, -2) @ force[..., None])[..., 0] / robot.KP
+        if self.swing_gravity_feedforward:
+            q_ff = q_ff + swing[..., None].to(q.dtype) * self.leg_gravity.to(q) / robot.KP
         return torch.minimum(torch.maximum(q_ff.flatten(-2), self.kin.lower), self.kin.upper)
 
     def phase_from_steps(self, step_count: torch.Tensor) -> torch.Tensor:
@@ -357,6 +384,181 @@ class ScriptedWalk(TensorDictModuleBase):
         """A copy with some gait fields changed (the kinematics are shared)."""
         return ScriptedWalk(replace(self.config, **changes), follow_planner=self.follow_planner,
                             kinematics=self.kin)
+
+
+PLANNED_WALK_CONFIG = ScriptedWalkConfig(dynamics_feedforward=0.6)
+"""The planned walk's gait: the scripted walk's, with less inertial feed-forward (with the swing
+closed loop, 1.15 overshoots the targets; measured on flat ground at 0.4 m/s, ``docs/kinematics.md``)."""
+
+
+class PlannedWalk(ScriptedWalk):
+    """The scripted walk placing each swing foot, closed loop, on the planner's target.
+
+    The model-based ceiling of the foothold planner: a controller that lands where it is told.
+    Stance legs run the scripted walk's sweep from the point each foot actually landed on;
+    every step, each swing foot's target is a point of a world-frame swing, from where the foot
+    lifted off to the planner's target (``foot_target_world``; horizontal cosine profile, √sin
+    height profile of apex ``swing_height · swing_height_gain``), expressed in the *measured*
+    base frame (position and full orientation) and solved by leg IK. The feed-forward terms of
+    :meth:`ScriptedWalk.servo_targets` see the same swing at the neighbouring phases with the base
+    moved at its measured velocity; a swing leg also gets its own gravity torque fed forward, and
+    ``swing_feedback ×`` the foot's current distance from its swing point is added to the aim (the
+    soft servo's steady error). Until the planner starts the swing (its schedule lags this walk's
+    ``phase_lead``) the swing aims at the open-loop touchdown point.
+
+    Reads ``gait_phase`` or ``step_count``, ``command``, ``base_pos [N, 3]``, ``base_quat [N, 4]``,
+    ``foot_pos [N, 4, 3]``, ``foot_target_world [N, 4, 2]`` and ``foot_swing [N, 4]``; writes
+    ``action [N, 12]``. Keeps per env the lift-off points and the landing points of the feet,
+    reset where ``step_count`` is 0.
+
+    Example::
+
+        policy = PlannedWalk()
+        env = make_scripted_env(policy.config, EnvConfig(num_envs=8, density=15.0, obstacle_mode="virtual"))
+        rollout = env.rollout(250, policy)
+    """
+
+    swing_gravity_feedforward = True
+
+    def __init__(self, config: ScriptedWalkConfig = PLANNED_WALK_CONFIG, *,
+                 kinematics: Go2Kinematics | None = None, swing_feedback: float = 0.7,
+                 step_over: bool = True, step_over_clearance: float = 0.03, max_apex: float = 0.16,
+                 upright: float = 0.0):
+        super().__init__(config, kinematics=kinematics)
+        if not swing_feedback >= 0:
+            raise ValueError(f"swing_feedback must be >= 0, got {swing_feedback}")
+        if not (step_over_clearance >= 0 and max_apex > 0):
+            raise ValueError(f"step_over_clearance must be >= 0 and max_apex > 0, got "
+                             f"{step_over_clearance} and {max_apex}")
+        self.swing_feedback = float(swing_feedback)
+        self.step_over = bool(step_over)
+        self.step_over_clearance = float(step_over_clearance)
+        self.max_apex = float(max_apex)
+        if not 0.0 <= upright < 0.5:
+            raise ValueError(f"upright must lie in [0, 0.5), got {upright}")
+        self.upright = float(upright)
+        self.in_keys = [keys.STEP_COUNT, keys.COMMAND, keys.BASE_POS, keys.BASE_QUAT, keys.BASE_LIN_VEL, keys.FOOT_POS,
+                        keys.FOOT_TARGET_WORLD, keys.FOOT_RAIBERT_WORLD, keys.FOOT_SWING]
+        self._liftoff: torch.Tensor | None = None      # [N, 4, 2] world xy where each swing began
+        self._stand: torch.Tensor | None = None        # [N, 4, 2] planned offset of each stance
+        self._walk_swing: torch.Tensor | None = None   # [N, 4] the walk's swing flags last step
+
+    def with_config(self, **changes) -> "PlannedWalk":
+        return PlannedWalk(replace(self.config, **changes), kinematics=self.kin, swing_feedback=self.swing_feedback,
+                           step_over=self.step_over, step_over_clearance=self.step_over_clearance,
+                           max_apex=self.max_apex)
+
+    def _phases(self, gait_phase: torch.Tensor) -> torch.Tensor:
+        """The walk's own foot phases ``[N, 4]`` at ``gait_phase [N]`` (with the lead)."""
+        c = self.config
+        t = torch.remainder(gait_phase.to(torch.float64) + c.phase_lead, 1.0)
+        return foot_phases(t, torch.tensor(c.phase_offsets, dtype=torch.float64))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"PlannedWalk takes a tensordict of batch [N], got {tuple(tensordict.batch_size)}")
+        missing = [k for k in self.in_keys[1:] if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"PlannedWalk needs {missing}: run it on an env with the gait clock and the "
+                           f"planner (make_scripted_env)")
+        n = tensordict.batch_size[0]
+        f64 = lambda k: tensordict.get(k).to(torch.float64)  # noqa: E731
+        step_count = tensordict.get(keys.STEP_COUNT) if keys.STEP_COUNT in tensordict.keys() else None
+        if keys.GAIT_PHASE in tensordict.keys():
+            phase = f64(keys.GAIT_PHASE).reshape(n)
+        elif step_count is not None:
+            phase = self.phase_from_steps(step_count)
+        else:
+            raise KeyError(f"PlannedWalk needs {keys.GAIT_PHASE!r} or {keys.STEP_COUNT!r} in the input")
+        command = f64(keys.COMMAND).reshape(n, 3)
+        base_pos, quat = f64(keys.BASE_POS), f64(keys.BASE_QUAT)
+        foot_xy = f64(keys.FOOT_POS)[..., :2]
+        target_w = f64(keys.FOOT_TARGET_WORLD)
+        offset_w = target_w - f64(keys.FOOT_RAIBERT_WORLD)
+        for name, value in (("command", command), ("base_pos", base_pos), ("base_quat", quat),
+                            ("foot_pos", foot_xy), ("foot_target_world", target_w), ("gait phase", phase)):
+            if not torch.isfinite(value).all():
+                raise ValueError(f"PlannedWalk: {name} must be finite")
+        yaw = quat_to_rpy(quat)[:, 2]
+        pose = torch.cat([base_pos[:, :2], yaw[:, None]], -1)
+        swing = swing_mask(self._phases(phase), self.config.duty)
+        # the planner's offset from its Raibert point, in the heading frame: the stance that
+        # follows a landing runs the open-loop stance line shifted by it
+        offset = rotate_2d(offset_w, -yaw[:, None])
+        fresh = self._liftoff is None or self._liftoff.shape[0] != n
+        if fresh:
+            self._liftoff, self._stand, self._walk_swing = foot_xy.clone(), offset.clone(), swing.clone()
+        elif step_count is not None:  # envs that were reset start from where their feet are
+            new = (step_count.reshape(n) == 0)
+            self._liftoff[new], self._stand[new], self._walk_swing[new] = foot_xy[new], offset[new], swing[new]
+        lifting = swing & ~self._walk_swing
+        landing = ~swing & self._walk_swing
+        self._liftoff = torch.where(lifting[..., None], foot_xy, self._liftoff)
+        self._stand = torch.where(landing[..., None], offset, self._stand)
+        self._walk_swing = swing.clone()
+        # the open-loop touchdown point, for swings the planner has not started yet
+        touchdown = self.touchdown_points(command)                              # [N, 4, 2]
+        planning = tensordict.get(keys.FOOT_SWING).reshape(n, robot.NUM_LEGS).bool()
+        end_w = torch.where((planning & swing)[..., None], target_w, heading_to_world(touchdown, pose))
+        stand = self._stand
+        # the sway aims at the support the feet actually give: where the stance feet stand and
+        # where the swing feet will land
+        support = torch.where(swing[..., None], world_to_heading(end_w, pose), world_to_heading(foot_xy, pose))
+        c = self.config
+        apex = torch.full(swing.shape, c.swing_height * c.swing_height_gain, dtype=torch.float64)
+        if self.step_over and keys.OBSTACLE_AABB in tensordict.keys():
+            # lift the swing over the tallest box on its way (sole above its top by the clearance)
+            tallest = corridor_height(self._liftoff, end_w, f64(keys.OBSTACLE_AABB), f64(keys.OBSTACLE_HEIGHT),
+                                      tensordict.get(keys.OBSTACLE_VALID))
+            apex = torch.maximum(apex, tallest + self.step_over_clearance)
+            apex = apex.clamp_max(self.max_apex)
+        # the base's measured velocity (the sway included) moves it at the feed-forward's phases
+        v_world = quat_rotate(quat, f64(keys.BASE_LIN_VEL))                      # [N, 3]
+        phi = self._phases(phase)                                                # [N, 4], with the lead
+        liftoff_point = 2 * self.nominal_xy(torch.float64) - touchdown            # the stance line's end
+        stance_z = robot.FOOT_RADIUS - c.base_height - c.stance_depth
+
+        def swing_points(shift):
+            progress = ((phi + shift - c.duty) / (1.0 - c.duty)).clamp(0.0, 1.0)
+            # horizontal progress waits for the foot to rise and is done before it comes down:
+            # a cosine over the middle of the swing, so the foot leaves and meets the floor upright
+            u = ((progress - self.upright) / (1.0 - 2.0 * self.upright)).clamp(0.0, 1.0)
+            s_ = (0.5 - 0.5 * torch.cos(torch.pi * u))[..., None]
+            xy = self._liftoff + (end_w - self._liftoff) * s_
+            # ends as deep below the floor as the stance line starts: the foot lands on time
+            z = (robot.FOOT_RADIUS - c.stance_depth * s_[..., 0]
+                 + apex * torch.sqrt(swing_height_reference_strict(progress, 1.0)))
+            return torch.cat([xy, z[..., None]], -1)                             # [N, 4, 3] world
+
+        # the servo's steady error (a swing leg sags under its own weight): aim past the swing
+        # point by a fraction of how far the foot is from it now
+        correction = self.swing_feedback * (swing_points(0.0) - f64(keys.FOOT_POS))
+
+        # Each foot keeps its current role (stance or swing) at the neighbouring phases of the
+        # feed-forward, its progress clamped, so a role change never reads another step's points.
+        def targets_at(shift):
+            along = ((phi + shift) / c.duty).clamp(0.0, 1.0)[..., None]
+            stance_xy = (touchdown + stand + (liftoff_point - touchdown) * along
+                         - self.sway_offset(torch.remainder(phi + shift, 1.0), support)[..., None, :])
+            stance = torch.cat([stance_xy, torch.full_like(stance_xy[..., :1], stance_z)], -1)
+            world = swing_points(shift) + correction
+            moved = base_pos + v_world * (shift / c.frequency)
+            in_base = quat_rotate_inverse(quat[:, None].expand(-1, robot.NUM_LEGS, 4), world - moved[:, None])
+            return torch.where(swing[..., None], in_base, stance), swing
+
+        q = self.servo_targets(targets_at)
+        action = (q - self.default_pos) / robot.ACTION_SCALE
+        tensordict.set("action", action.to(torch.float32))
+        return tensordict
+
+    def touchdown_points(self, command: torch.Tensor) -> torch.Tensor:
+        """The open-loop stance line's start ``[N, 4, 2]`` (heading frame, relative to the base)
+        for ``command [N, 3]``: where :meth:`ScriptedWalk.foot_targets` puts a foot at touchdown."""
+        c = self.config
+        sweep = c.speed_gain * command.to(torch.float64)
+        sweep[..., 0] += c.forward_bias
+        nominal = self.nominal_xy(torch.float64).expand(command.shape[0], robot.NUM_LEGS, 2)
+        return raibert_footholds(nominal, sweep, c.frequency, c.duty)
 
 
 def make_scripted_env(config: ScriptedWalkConfig, env_config, command=(0.4, 0.0, 0.0), planner=None):

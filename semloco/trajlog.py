@@ -22,14 +22,19 @@ key                           shape          meaning
 ``swing_progress``            [T, N, 4]      φ_swing in [0, 1]
 ``behaviour``                 [T, N, 13]     B_t
 ``foot_target_world``         [T, N, 4, 2]   planned footholds, world (m)
+``near_obstacle_aabb``        [T, N, M, 4]   the M obstacles nearest the base, world footprints (m)
 ============================  =============  ======================================================
 
 The first nine (``time`` and the raw state) are required; the planner keys are present when the
 env ran the gait clock and planner transforms. Optional keys recorded when present:
 ``foot_target`` (heading frame), ``foot_phase``, ``gait_phase``, ``foot_target_safe``,
 ``base_pose``, ``joint_torque``, ``joint_target``, ``foot_obstacle_contact``, ``body_contact``,
-``obstacle_density``, ``action``, ``done``, ``terminated``, ``truncated``; any other
-``[T, N, ...]`` array may be added by name. ``done`` at step t means the env was reset after t, so
+``obstacle_density``, ``action``, ``done``, ``terminated``, ``truncated``, ``foot_raibert_world``
+(the Raibert point each target was searched around); any other ``[T, N, ...]`` array may be added
+by name. When the state holds the env's obstacles, the recorder also logs the ``M`` nearest the
+base (``near_obstacle_aabb``, ``near_obstacle_height``, ``near_obstacle_cost``,
+``near_obstacle_valid``; :func:`nearest_obstacles`), enough to tell what each foot touched or
+came near without logging every slot of a large pool. ``done`` at step t means the env was reset after t, so
 step t + 1 starts a new episode.
 
 Example::
@@ -99,6 +104,7 @@ OPTIONAL_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
     keys.FOOT_OBSTACLE_CONTACT: ((NUM_LEGS,), "foot touched an obstacle this step (bool)"),
     keys.BODY_CONTACT: ((len(BODY_CONTACT_PARTS),), "non-foot part touched anything this step (bool)"),
     keys.DENSITY: ((1,), "obstacles per m^2 of the layout"),
+    keys.FOOT_RAIBERT_WORLD: ((NUM_LEGS, 2), "Raibert point of each planned foothold, world (m)"),
     ACTION: ((NUM_JOINTS,), "action that led to this state"),
     DONE: ((1,), "the episode ended at this step (bool)"),
     "terminated": ((1,), "terminated at this step (bool)"),
@@ -106,7 +112,22 @@ OPTIONAL_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
 }
 """Further standard keys, logged when present."""
 
-STANDARD_KEYS = {**REQUIRED_KEYS, **PLANNER_KEYS, **OPTIONAL_KEYS}
+NEAR_AABB = "near_obstacle_aabb"
+NEAR_HEIGHT = "near_obstacle_height"
+NEAR_COST = "near_obstacle_cost"
+NEAR_VALID = "near_obstacle_valid"
+NEAR_OBSTACLE_KEYS: dict[str, tuple[tuple[int | None, ...], str]] = {
+    NEAR_AABB: ((None, 4), "the obstacles nearest the base: world footprints (x_min, y_min, x_max, y_max) (m)"),
+    NEAR_HEIGHT: ((None,), "their top heights above the floor (m)"),
+    NEAR_COST: ((None,), "their fragility in [0, 1]"),
+    NEAR_VALID: ((None,), "the entry holds an obstacle (bool)"),
+}
+"""Obstacles near the robot, ``M`` per step (``None``: any size)."""
+DEFAULT_NEAR_OBSTACLES = 24
+"""Obstacles logged per step: at 25 obstacles/m² the 24 nearest lie within ~0.55 m of the base,
+beyond every foot and foothold."""
+
+STANDARD_KEYS = {**REQUIRED_KEYS, **PLANNER_KEYS, **OPTIONAL_KEYS, **NEAR_OBSTACLE_KEYS}
 
 
 class Trajectory:
@@ -173,10 +194,43 @@ def _check_arrays(arrays: Mapping[str, torch.Tensor]) -> tuple[int, int]:
     for k, v in arrays.items():
         if tuple(v.shape[:2]) != t_n:
             raise ValueError(f"{k} has shape {tuple(v.shape)}; every array must start with [T, N] = {t_n}")
-        if k in STANDARD_KEYS and tuple(v.shape[2:]) != STANDARD_KEYS[k][0]:
-            raise ValueError(f"{k} must have shape [T, N, {', '.join(map(str, STANDARD_KEYS[k][0]))}], "
-                             f"got {tuple(v.shape)}")
+        if k in STANDARD_KEYS and not _shape_matches(tuple(v.shape[2:]), STANDARD_KEYS[k][0]):
+            dims = ", ".join("M" if d is None else str(d) for d in STANDARD_KEYS[k][0])
+            raise ValueError(f"{k} must have shape [T, N, {dims}], got {tuple(v.shape)}")
     return t_n
+
+
+def _shape_matches(shape: tuple[int, ...], spec: tuple[int | None, ...]) -> bool:
+    return len(shape) == len(spec) and all(d is None or d == s for s, d in zip(shape, spec))
+
+
+def nearest_obstacles(state: TensorDictBase, count: int = DEFAULT_NEAR_OBSTACLES) -> dict[str, torch.Tensor]:
+    """The ``count`` valid obstacles nearest each env's base (horizontal distance to the
+    footprint), from the env's ``obstacle_*`` entries ``[N, K, ...]``: ``{NEAR_AABB: [N, M, 4],
+    NEAR_HEIGHT, NEAR_COST: [N, M], NEAR_VALID: [N, M] bool}``, nearest first, padded with
+    invalid entries (zeros) when an env has fewer."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    aabb, valid = state.get(keys.OBSTACLE_AABB), state.get(keys.OBSTACLE_VALID).bool()
+    n, k = valid.shape
+    base = state.get(keys.BASE_POS)[:, None, :2].to(aabb.dtype)
+    gap = (base - torch.maximum(torch.minimum(base, aabb[..., 2:]), aabb[..., :2])).norm(dim=-1)
+    gap = torch.where(valid, gap, torch.full_like(gap, torch.inf))
+    m = min(count, k)
+    order = gap.topk(m, dim=-1, largest=False).indices                                # [N, m]
+    picked_valid = valid.gather(1, order)
+    out = {
+        NEAR_AABB: aabb.gather(1, order[..., None].expand(n, m, 4)),
+        NEAR_HEIGHT: state.get(keys.OBSTACLE_HEIGHT).gather(1, order),
+        NEAR_COST: state.get(keys.OBSTACLE_COST).gather(1, order),
+        NEAR_VALID: picked_valid,
+    }
+    out = {name: torch.where(picked_valid.view(n, m, *([1] * (v.ndim - 2))), v, torch.zeros_like(v))
+           for name, v in out.items()}
+    if m < count:  # a pool smaller than count: pad
+        out = {name: torch.cat([v, torch.zeros(n, count - m, *v.shape[2:], dtype=v.dtype)], 1)
+               for name, v in out.items()}
+    return out
 
 
 def _to_numpy(v) -> np.ndarray:
@@ -232,14 +286,21 @@ class TrajectoryRecorder:
     Args:
         extra_keys: further keys of the state TensorDicts to record (each ``[N, ...]``).
         dt: policy step (s), for ``time`` when the states carry no ``step_count``.
+        near_obstacles: obstacles nearest the base logged per step when the states hold the
+            env's obstacles (:func:`nearest_obstacles`); 0 logs none.
 
     Every standard key (see the module docstring) found in the first state appended is
     recorded at every step; a later state missing one raises ``KeyError``.
     """
 
-    def __init__(self, extra_keys: tuple[str, ...] = (), dt: float = POLICY_DT):
+    def __init__(self, extra_keys: tuple[str, ...] = (), dt: float = POLICY_DT,
+                 near_obstacles: int = DEFAULT_NEAR_OBSTACLES):
+        if near_obstacles < 0:
+            raise ValueError(f"near_obstacles must be >= 0, got {near_obstacles}")
         self.extra_keys = tuple(extra_keys)
         self.dt = float(dt)
+        self.near_obstacles = int(near_obstacles)
+        self._with_obstacles = False
         self._keys: tuple[str, ...] | None = None
         self._frames: dict[str, list[torch.Tensor]] = {}
         self._steps = 0
@@ -257,6 +318,10 @@ class TrajectoryRecorder:
             present = [k for k in STANDARD_KEYS if k not in (TIME, ACTION) and k in state.keys()]
             self._keys = tuple(present) + tuple(k for k in self.extra_keys if k not in present)
             self._frames = {k: [] for k in (TIME,) + self._keys}
+            self._with_obstacles = (self.near_obstacles > 0 and keys.OBSTACLE_AABB in state.keys()
+                                    and NEAR_AABB not in self._keys)
+            if self._with_obstacles:
+                self._frames.update({k: [] for k in NEAR_OBSTACLE_KEYS})
             self._with_action = action is not None
             if self._with_action:
                 self._frames[ACTION] = []
@@ -265,6 +330,9 @@ class TrajectoryRecorder:
             if k not in state.keys():
                 raise KeyError(f"state at step {self._steps} lacks {k!r}, recorded from step 0")
             self._frames[k].append(state.get(k).detach().cpu().clone())
+        if self._with_obstacles:
+            for k, v in nearest_obstacles(state, self.near_obstacles).items():
+                self._frames[k].append(v.detach().cpu())
         if keys.STEP_COUNT in state.keys():
             time = state.get(keys.STEP_COUNT).reshape(n).to(torch.float64) * self.dt
         else:

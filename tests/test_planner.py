@@ -474,3 +474,23 @@ def test_the_reach_table_never_calls_reachable_what_the_leg_ik_cannot_reach():
     assert says.float().mean() > 0.15                             # the table covers the legs' reach
     assert not (says & ~ik).any()                                 # and never more
     assert (ik & ~says).float().mean() < 0.05                     # conservative by about a cell
+
+
+# ------------------------------------------------------------------------------------ swing corridor
+def test_corridor_height_is_the_tallest_box_the_swing_passes_over():
+    from semloco.planning import corridor_height
+
+    start = torch.tensor([[[0.0, 0.0], [0.0, 0.3], [0.0, -0.3], [0.0, 0.6]]])
+    end = torch.tensor([[[0.3, 0.0], [0.3, 0.3], [0.0, -0.3], [0.3, 0.9]]])
+    boxes = torch.tensor([[[0.10, -0.02, 0.14, 0.02],      # on FL's line, 8 cm tall
+                           [0.20, -0.10, 0.25, -0.01],     # 1 cm beside FL's line: within the foot radius
+                           [0.10, 0.33, 0.14, 0.40],       # 3 cm beside FR's line: clear of it
+                           [0.10, 0.70, 0.14, 0.74]]])     # across RR's diagonal
+    height = torch.tensor([[0.08, 0.12, 0.20, 0.05]])
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    got = corridor_height(start, end, boxes, height, valid, radius=0.022)
+    # FL meets both of its boxes (the taller counts); FR passes 3 cm > 2.2 cm beside its box; RL does
+    # not move and stands clear; RR's line crosses y ∈ [0.68, 0.76] at x ∈ [0.08, 0.16]
+    torch.testing.assert_close(got, torch.tensor([[0.12, 0.0, 0.0, 0.05]]))
+    valid[0, 1] = False
+    torch.testing.assert_close(corridor_height(start, end, boxes, height, valid)[0, 0], torch.tensor(0.08))

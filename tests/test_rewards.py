@@ -79,3 +79,33 @@ def test_reward_config_validation():
     assert dict((t.name, t.weight) for t in cfg.primary)["foothold_tracking_exp"] == 0.0
     with pytest.raises(ValueError, match="no reward term"):
         R.RewardConfig().with_weight("nope", 1.0)
+
+
+def test_touchdown_reward_pays_landing_feet_for_where_they_landed():
+    foot = torch.zeros(1, 4, 2)
+    target = torch.tensor([[[0.02, 0.0], [0.0, 0.0], [0.0, 0.0], [0.3, 0.0]]])
+    landed = torch.tensor([[1.0, 1.0, 0.0, 1.0]])
+    got = R.foothold_touchdown_exp(foot, target, landed, sigma=0.0004)
+    # FL 2 cm off: e^-1; FR on target: 1; RL not landing; RR 30 cm off: ~0
+    assert got.item() == pytest.approx(math.exp(-1.0) + 1.0, rel=1e-5)
+
+
+def test_late_swing_tracking_ignores_the_early_swing():
+    foot = torch.zeros(1, 4, 2)
+    target = torch.tensor([[[0.05, 0.0]] * 4])
+    progress = torch.tensor([[0.2, 0.59, 0.6, 0.9]])
+    got = R.foothold_late_swing_exp(foot, target, progress, sigma=0.0025, start=0.6)
+    assert got.item() == pytest.approx(2 * math.exp(-1.0), rel=1e-5)
+
+
+def test_the_reward_transform_detects_touchdowns_after_two_steps_in_the_air():
+    from tensordict import TensorDict
+
+    from semloco import keys
+    from semloco.rl.transforms import MultiplicativeReward
+
+    t = MultiplicativeReward()
+    contacts = [[1, 1, 1, 1], [0, 1, 1, 1], [1, 1, 1, 1], [0, 1, 1, 1], [0, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]]
+    seen = [t._touchdown(TensorDict({keys.FOOT_CONTACT: torch.tensor([c], dtype=torch.bool)}, [1]))[0, 0].item()
+            for c in contacts]
+    assert seen == [0, 0, 0, 0, 0, 1, 0]          # one step up is chatter; two steps up, then down, a landing

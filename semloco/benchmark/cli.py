@@ -58,7 +58,7 @@ from semloco.benchmark.video import render_video
 def main(argv=None) -> Evaluation | None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", "--checkpoint", dest="policies", action="append", default=[], metavar="SPEC",
-                   help="stand, blind-walk, a checkpoint path or NAME=PATH (repeat for several)")
+                   help="stand, blind-walk, planned-walk, a checkpoint path or NAME=PATH (repeat for several)")
     p.add_argument("--densities", type=float, nargs="+", default=list(PAPER_DENSITIES), metavar="RHO")
     p.add_argument("--trials", type=int, default=500, help="trials per density (default 500)")
     p.add_argument("--out", type=Path, default=Path("runs/eval"))
@@ -95,7 +95,7 @@ def main(argv=None) -> Evaluation | None:
         print(f"\nmerged into {a.out}/")
         return None
     if not a.policies:
-        p.error("give at least one --policy (stand, blind-walk, or a checkpoint path)")
+        p.error("give at least one --policy (stand, blind-walk, planned-walk, or a checkpoint path)")
     try:
         protocol = Protocol(densities=tuple(a.densities), trials=a.trials, forward_speed=a.speed,
                             time_limit_s=a.time_limit, obstacle_mode=a.obstacle_mode, layout_seed=a.seed,

@@ -101,6 +101,12 @@ class FootstepEvents:
     """``[..., 4]`` bool: that footstep touched an obstacle."""
     harm: torch.Tensor
     """``[..., 4]``: largest fragility touched by that footstep (0 if it did not collide)."""
+    landed_on: torch.Tensor
+    """``[..., 4]`` bool: that footstep touched an obstacle on its touchdown step (a subset of
+    ``colliding``; the rest of ``colliding`` touched only during the swing)."""
+    stance_contact: torch.Tensor
+    """``[..., 4]`` bool: a foot bearing load began touching an obstacle on this step (not a
+    footstep's touch: C does not count it; a kicked or sliding stance foot)."""
 
 
 _NOT_LANDED = -(1 << 40)
@@ -171,7 +177,9 @@ class FootstepCounter:
         harm = torch.maximum(self.harm, torch.where(new_touch, phi, zero))
         touchdown = support & (self.air_steps >= self.min_air_steps)
         colliding = touchdown & touched
-        events = FootstepEvents(touchdown, colliding, torch.where(colliding, harm, zero))
+        standing = support & (self.air_steps == 0)          # supported on the step before too
+        events = FootstepEvents(touchdown, colliding, torch.where(colliding, harm, zero),
+                                colliding & obstacle, standing & new_touch)
         # The swing window closes at a touchdown and stays shut through stance (a supported step
         # after a supported step, or the first landing).
         closed = support & (touchdown | (self.air_steps <= 0))

@@ -7,6 +7,9 @@
 * ``"blind-walk"``: the scripted open-loop walk of :mod:`semloco.scripted` (joint trajectories
   from the gait clock, no perception), the benchmark's reference for the step collision rate of a
   policy that cannot see;
+* ``"planned-walk"``: the same walk placing every swing foot closed loop on the planner's target
+  (:class:`semloco.scripted.PlannedWalk`, ground-truth obstacles): the ceiling of the foothold
+  planner with a controller that lands where it is told;
 * a path to a training checkpoint (``*.pt`` of :mod:`semloco.rl.train`), optionally named as
   ``NAME=PATH``: the actor's mean action (deterministic), run on the observation, map and planner
   settings the checkpoint's stage was trained with.
@@ -28,7 +31,7 @@ from semloco import robot
 from semloco.rl.networks import ACTOR_IN_KEYS, LIN_VEL_ESTIMATE, Actor
 from semloco.rl.task import TaskConfig
 
-BUILTIN_POLICIES: tuple[str, ...] = ("stand", "blind-walk")
+BUILTIN_POLICIES: tuple[str, ...] = ("stand", "blind-walk", "planned-walk")
 
 
 @dataclass
@@ -105,12 +108,13 @@ def load_policy(spec: str) -> EvalPolicy:
         raise ValueError(f"policy: expected a built-in name or a checkpoint path, got {spec!r}")
     if spec == "stand":
         return EvalPolicy("stand", StandPolicy(), TaskConfig(), "builtin")
-    if spec == "blind-walk":
+    if spec in ("blind-walk", "planned-walk"):
         from semloco.planning.transforms import GaitClockConfig
-        from semloco.scripted import ScriptedWalk
+        from semloco.scripted import PlannedWalk, ScriptedWalk
 
-        walk = ScriptedWalk()  # the clock (which the walk reads) and the planner run the walk's gait
-        return EvalPolicy("blind-walk", walk, TaskConfig(gait=GaitClockConfig(behaviour=walk.config.behaviour())),
+        walk = ScriptedWalk() if spec == "blind-walk" else PlannedWalk()
+        # the clock (which the walk reads) and the planner run the walk's gait
+        return EvalPolicy(spec, walk, TaskConfig(gait=GaitClockConfig(behaviour=walk.config.behaviour())),
                           "builtin")
     name, sep, path = spec.partition("=")
     if not sep:

@@ -206,6 +206,58 @@ def elevation_above_ground(elevation: torch.Tensor) -> torch.Tensor:
     return elevation - ground[..., None, None]
 
 
+def corridor_height(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tensor, height: torch.Tensor,
+                    box_valid: torch.Tensor, radius: float = FOOT_RADIUS) -> torch.Tensor:
+    """Height of the tallest box a foot would pass over on the straight line from ``start_xy`` to
+    ``end_xy`` (its swing), 0 where the corridor is clear: what a swing has to clear.
+
+    A box counts when its footprint, grown by ``radius`` on every side, meets the segment (slab
+    test, boundary included). ``start_xy``, ``end_xy`` ``[..., L, 2]`` world (m); ``boxes [..., K, 4]``
+    world footprints, ``height``, ``box_valid [..., K]`` → ``[..., L]`` (m).
+    """
+    _check_boxes(boxes, box_valid)
+    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
+        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
+                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
+    if height.shape != box_valid.shape:
+        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
+    for name, value in (("start_xy", start_xy), ("end_xy", end_xy), ("boxes", boxes), ("height", height)):
+        _check_finite(name, value)
+    a = start_xy[..., :, None, :]                                                  # [..., L, 1, 2]
+    d = (end_xy - start_xy)[..., :, None, :]
+    b = boxes[..., None, :, :].to(start_xy.dtype)                                  # [..., 1, K, 4]
+    hit = _segments_meet_boxes(a, d, b[..., :2] - radius, b[..., 2:] + radius)
+    crossed = hit & box_valid[..., None, :].bool()                                 # [..., L, K]
+    tall = torch.where(crossed, height[..., None, :].to(start_xy.dtype), torch.zeros((), dtype=start_xy.dtype))
+    return tall.amax(-1) if tall.shape[-1] else torch.zeros(tall.shape[:-1], dtype=start_xy.dtype)
+
+
+def _segments_meet_boxes(a: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Whether segments ``a + t·d``, ``t ∈ [0, 1]``, meet boxes ``[lo, hi]`` (slab test, boundary
+    included); every argument ``[..., 2]``, broadcast → ``[...]``."""
+    parallel = d.abs() < 1e-12
+    inside = (a >= lo) & (a <= hi)
+    safe_d = torch.where(parallel, torch.ones_like(d), d)
+    t1, t2 = (lo - a) / safe_d, (hi - a) / safe_d
+    inf = torch.full_like(t1, torch.inf)
+    t_lo = torch.where(parallel, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
+    t_hi = torch.where(parallel, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    return t_lo.amax(-1).clamp_min(0.0) <= t_hi.amin(-1).clamp_max(1.0)
+
+
+class SwingCheck(NamedTuple):
+    """The swing veto of a search: a candidate whose straight swing from where the foot lifts off
+    passes over a box taller than ``step_height`` counts as colliding (the foot would have to
+    step over it, higher than the gait lifts)."""
+
+    start_xy: torch.Tensor
+    """``[..., 4, 2]`` world point each foot swings from (its lift-off) (m)."""
+    height: torch.Tensor
+    """``[..., K]`` box tops above the floor (m), for the boxes of the search."""
+    step_height: float
+    """Boxes up to this tall (m) are stepped over; taller ones must not lie on the swing's way."""
+
+
 # ---------------------------------------------------------------------------- grid search
 class _CandidateTable(NamedTuple):
     """The static part of a search: candidates in grid order ``g = (a + h)·M + (b + h)`` and the
@@ -308,22 +360,29 @@ def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Ten
 
 
 def _select(raibert: torch.Tensor, table: _CandidateTable, collision: torch.Tensor,
-            batch: torch.Size, unreachable: torch.Tensor | None = None,
-            w_collision: float = 0.0) -> FootholdSearch:
+            batch: torch.Size, unreachable: torch.Tensor | None = None, w_collision: float = 0.0,
+            blocked: torch.Tensor | None = None) -> FootholdSearch:
     """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order.
-    ``unreachable [B, 4, C]`` (bool) ranks a candidate after every reachable one; a vetoed
-    choice (no reachable candidate at all) costs ``w_collision`` more and is not safe."""
+
+    Candidates rank in tiers, each tier by J and the tie-breaks: free ones, then free ones whose
+    swing is ``blocked [B, 4, C]``, then colliding ones; candidates ``unreachable [B, 4, C]`` come
+    after every reachable one. A blocked or unreachable choice costs ``w_collision`` more than its
+    J, and only a first-tier choice is safe."""
     outcomes = 2 * table.offsets.shape[0]
-    key = collision * table.key_delta + table.key_free                            # [B, 4, C]
+    tier = 2 * collision.to(torch.int32)
+    if blocked is not None:
+        tier = tier + blocked.to(torch.int32)
     if unreachable is not None:
-        key = key + unreachable * outcomes
+        tier = tier + 4 * unreachable.to(torch.int32)
+    key = collision * table.key_delta + table.key_free + tier * outcomes            # [B, 4, C]
     leg_start = torch.arange(0, NUM_LEGS * outcomes, outcomes, device=raibert.device)
     raw = key.amin(dim=-1)                                                        # [B, 4]
     best = (raw % outcomes + leg_start).view(-1)                                  # [B·4]
-    vetoed = (raw >= outcomes).view(-1)
+    chosen_tier = (raw // outcomes).view(-1)
+    flagged = (chosen_tier % 2 == 1) | (chosen_tier >= 4)                         # blocked or out of reach
     target = raibert + table.offsets[table.by_key_grid[best]].view(-1, NUM_LEGS, 2)
-    cost = table.by_key_cost[best] + vetoed * w_collision
-    safe = ~table.by_key_collides[best] & ~vetoed
+    cost = table.by_key_cost[best] + flagged * w_collision
+    safe = ~table.by_key_collides[best] & ~flagged
     return FootholdSearch(target.reshape(*batch, NUM_LEGS, 2), cost.reshape(*batch, NUM_LEGS),
                           safe.reshape(*batch, NUM_LEGS))
 
@@ -381,6 +440,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                      w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                      w_collision: float = DEFAULT_W_COLLISION, foot_radius: float = FOOT_RADIUS,
                      margin: float = DEFAULT_SAFETY_MARGIN, reach: ReachCheck | None = None,
+                     swing: SwingCheck | None = None,
                      method: Literal["auto", "culled", "dense"] = "auto") -> FootholdSearch:
     """Refine Raibert footholds by an M×M grid search against world obstacle boxes.
 
@@ -390,7 +450,10 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
     ``J = w_x⁺·max(Δx, 0) + w_x⁻·max(-Δx, 0) + w_y·|Δy| + w_col·collision``; the argmin wins. Ties
     go to a collision-free candidate, then to the one nearest the Raibert point, then to the
     outward lateral step, then to the backward one. With ``reach``, candidates the leg cannot reach
-    are vetoed: ranked after every reachable candidate, colliding or not.
+    are vetoed: ranked after every reachable candidate, colliding or not. With ``swing``, a
+    candidate whose straight swing from the foot's lift-off point passes over a box taller than
+    ``swing.step_height`` (grown by the foot radius) ranks after every free candidate and before
+    every colliding one (better a high step than a step on the box); either veto makes it unsafe.
 
     Because every step away from the Raibert point costs, the argmin of an avoidance lands on the
     dilated boundary: ``margin`` is the room left for the tracking error of whoever steps there
@@ -404,6 +467,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         box_valid: ``[..., K]`` bool.
         foot_radius, margin: the boxes are dilated by their sum (m).
         reach: the reachability veto (:class:`ReachCheck`), or None.
+        swing: the swing veto (:class:`SwingCheck`), or None.
         method: ``"culled"`` tests only the boxes near each leg's grid, one interval per grid
             row (fast for many envs); ``"dense"`` tests every candidate against every box (the
             reference, and faster for a handful of envs); ``"auto"`` picks by size. All exact.
@@ -445,8 +509,49 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                                           dilation, grid_size, resolution)
         per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
     collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
+    blocked = (None if swing is None else
+               _swing_blocked(centre, c, s, table.offsets, swing, flat_boxes, valid, batch, foot_radius))
     unreachable = _unreachable(raibert, table.offsets, reach, batch)
-    return _select(raibert, table, collision, batch, unreachable, w_collision)
+    return _select(raibert, table, collision, batch, unreachable, w_collision, blocked)
+
+
+def _swing_blocked(centre, c, s, offsets, swing: SwingCheck, boxes, valid, batch, radius) -> torch.Tensor:
+    """``[B, 4, C]`` bool: candidates whose straight swing from ``swing.start_xy`` meets a valid box
+    taller than ``swing.step_height`` grown by ``radius``. Only (leg, box) pairs whose boxes
+    overlap the region the leg's swings can cover are tested."""
+    if not isinstance(swing, SwingCheck):
+        raise ValueError(f"swing must be a SwingCheck or None, got {type(swing).__name__}")
+    num, k = boxes.shape[:2]
+    start = swing.start_xy.to(centre.dtype)
+    if start.shape != (*batch, NUM_LEGS, 2):
+        raise ValueError(f"swing.start_xy must have shape {(*batch, NUM_LEGS, 2)}, got {tuple(start.shape)}")
+    height = swing.height.to(centre.dtype)
+    if height.shape != (*batch, k):
+        raise ValueError(f"swing.height must have shape {(*batch, k)}, got {tuple(height.shape)}")
+    if not (math.isfinite(swing.step_height) and swing.step_height >= 0):
+        raise ValueError(f"swing.step_height must be a finite value >= 0 (m), got {swing.step_height}")
+    _check_finite("swing.start_xy", start)
+    start = start.reshape(num, NUM_LEGS, 2)
+    tall = valid & (height.reshape(num, k) > swing.step_height)
+    blocked = torch.zeros(num * NUM_LEGS, offsets.shape[0], dtype=torch.bool, device=centre.device)
+    if not bool(tall.any()):
+        return blocked.view(num, NUM_LEGS, -1)
+    half = offsets.abs().amax()
+    extent = (half * (c.abs() + s.abs()))[..., None]                                 # [B, 4, 1]
+    lo = torch.minimum(start, centre - extent)                                       # [B, 4, 2]
+    hi = torch.maximum(start, centre + extent)
+    grown = boxes + boxes.new_tensor([-radius, -radius, radius, radius])
+    g = grown[:, None]                                                               # [B, 1, K, 4]
+    near = ((g[..., 0] <= hi[..., 0, None]) & (g[..., 2] >= lo[..., 0, None])
+            & (g[..., 1] <= hi[..., 1, None]) & (g[..., 3] >= lo[..., 1, None]) & tall[:, None, :])
+    leg_row, box = near.view(num * NUM_LEGS, k).nonzero(as_tuple=True)
+    if leg_row.numel():
+        ends = _offsets_to_world(centre, c, s, offsets).view(num * NUM_LEGS, -1, 2)[leg_row]   # [P, C, 2]
+        a = start.view(-1, 2)[leg_row][:, None, :]                                             # [P, 1, 2]
+        pair = grown.view(-1, 4)[(leg_row // NUM_LEGS) * k + box][:, None, :]                  # [P, 1, 4]
+        hit = _segments_meet_boxes(a, ends - a, pair[..., :2], pair[..., 2:])                  # [P, C]
+        blocked.index_put_((leg_row,), hit, accumulate=True)           # OR over the boxes of a leg
+    return blocked.view(num, NUM_LEGS, -1)
 
 
 # Elements of the largest temporary per chunk of envs, measured on a 2-core CPU: the map

@@ -7,6 +7,7 @@ Both transforms keep per-env state and reset it per env on partial resets (``"_r
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -26,6 +27,7 @@ from semloco.planning.footholds import (
     DEFAULT_W_X_FORWARD,
     DEFAULT_W_Y,
     ReachCheck,
+    SwingCheck,
     _check_grid,
     elevation_above_ground,
     predict_base_pose,
@@ -219,6 +221,10 @@ class FootholdPlannerConfig:
     safety_margin: float = DEFAULT_SAFETY_MARGIN
     """Room for tracking error beyond the foot radius (m): a safe target lies at least
     ``foot_radius + safety_margin`` from every obstacle (the argmin of J sits on that boundary)."""
+    step_height: float | None = 0.05
+    """Boxes taller than this (m) must not lie on a swing's straight way from its lift-off to the
+    candidate (``footholds.SwingCheck``): the foot would have to clear them higher than the gait
+    lifts. ``None`` checks landing points only (the paper's planner). Box obstacles only."""
     reach_veto: bool = True
     """Never choose a candidate the leg cannot reach, at touchdown (base at the behaviour's
     height, level) or at lift-off (after the stance time at the command): the reachable-region
@@ -248,6 +254,8 @@ class FootholdPlannerConfig:
                              f"got {self.source!r}")
         if not 0.0 < self.freeze_progress <= 1.0:
             raise ValueError(f"freeze_progress must lie in (0, 1], got {self.freeze_progress}")
+        if self.step_height is not None and not (math.isfinite(self.step_height) and self.step_height >= 0):
+            raise ValueError(f"step_height must be None or a finite value >= 0 (m), got {self.step_height}")
 
     def search_kwargs(self) -> dict:
         """Keyword arguments shared by the two search functions."""
@@ -273,7 +281,9 @@ class FootholdPlanner(Transform):
     ``keys.FOOT_SWING``, ``keys.SWING_PROGRESS [N, 4]``, ``keys.BASE_POSE [N, 3]`` and either
     ``keys.OBSTACLE_AABB [N, K, 4]`` + ``keys.OBSTACLE_VALID [N, K]`` or ``keys.MAPS
     [N, 2, 30, 24]`` (with ``keys.MAP_POSE [N, 3]`` when present); writes ``keys.FOOT_TARGET [N, 4, 2]`` (current heading frame),
-    ``keys.FOOT_TARGET_WORLD [N, 4, 2]`` and ``keys.FOOT_TARGET_SAFE [N, 4]`` bool.
+    ``keys.FOOT_TARGET_WORLD [N, 4, 2]``, ``keys.FOOT_TARGET_SAFE [N, 4]`` bool and
+    ``keys.FOOT_RAIBERT_WORLD [N, 4, 2]``, the Raibert point each target was searched around
+    (their distance is how far the planner moved the foothold to avoid something).
 
     Obstacles are fixed in the world while the base moves during a swing, so each foot is planned
     at its predicted touchdown pose and the target is kept in the world frame: a swing foot is
@@ -296,15 +306,22 @@ class FootholdPlanner(Transform):
         super().__init__(
             in_keys=[keys.COMMAND, keys.BEHAVIOUR, keys.FOOT_PHASE, keys.FOOT_SWING,
                      keys.SWING_PROGRESS, keys.BASE_POSE, *obstacle_keys],
-            out_keys=[keys.FOOT_TARGET, keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE],
+            out_keys=[keys.FOOT_TARGET, keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE,
+                      keys.FOOT_RAIBERT_WORLD],
         )
         self.config = config
         self.register_buffer("_target_world", None)   # [*batch, 4, 2]
         self.register_buffer("_safe", None)           # [*batch, 4]
+        self.register_buffer("_raibert_world", None)  # [*batch, 4, 2]
+        self.register_buffer("_liftoff", None)        # [*batch, 4, 2] world, where each swing began
+        self.register_buffer("_was_swing", None)      # [*batch, 4]
 
     # -- planning
-    def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fresh world targets ``[*batch, 4, 2]`` and safe flags ``[*batch, 4]`` for every foot."""
+    def plan(self, tensordict: TensorDictBase, liftoff_xy: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Fresh world targets ``[*batch, 4, 2]``, safe flags ``[*batch, 4]`` and the world Raibert
+        points ``[*batch, 4, 2]`` searched around, for every foot. ``liftoff_xy [*batch, 4, 2]``
+        (world) is where each foot's swing starts, for the swing veto; default where the feet are."""
         cfg = self.config
         base_pose = _get(tensordict, keys.BASE_POSE)
         command = _get(tensordict, keys.COMMAND).to(base_pose.dtype)
@@ -319,11 +336,16 @@ class FootholdPlanner(Transform):
         touchdown = predict_base_pose(base_pose[..., None, :], command[..., None, :], horizon)
         reach = cfg.reach_check(b.base_height, command, b.duty / b.frequency)
         if cfg.source == "boxes":
+            swing = None
+            if cfg.step_height is not None and keys.FOOT_POS in tensordict.keys():
+                start = tensordict.get(keys.FOOT_POS)[..., :2] if liftoff_xy is None else liftoff_xy
+                swing = SwingCheck(start.to(base_pose.dtype), _get(tensordict, keys.OBSTACLE_HEIGHT),
+                                   cfg.step_height)
             result = search_footholds(raibert, touchdown, _get(tensordict, keys.OBSTACLE_AABB),
-                                      _get(tensordict, keys.OBSTACLE_VALID), reach=reach,
+                                      _get(tensordict, keys.OBSTACLE_VALID), reach=reach, swing=swing,
                                       **cfg.search_kwargs())
             world = touchdown[..., :2] + rotate_2d(result.target, touchdown[..., 2])
-            return world, result.safe
+            return world, result.safe, touchdown[..., :2] + rotate_2d(raibert, touchdown[..., 2])
         maps = _get(tensordict, keys.MAPS).to(base_pose.dtype)
         if maps.shape[-3:] != (2, *MAP_SHAPE):
             raise ValueError(f"{keys.MAPS} must have shape [..., 2, {MAP_SHAPE[0]}, {MAP_SHAPE[1]}], "
@@ -340,13 +362,16 @@ class FootholdPlanner(Transform):
         result = search_footholds_on_map(raibert, grid_map, threshold=threshold,
                                          frame_pose=relative, reach=reach, **cfg.search_kwargs())
         in_map_frame = relative[..., :2] + rotate_2d(result.target, relative[..., 2])
-        return heading_to_world(in_map_frame, map_pose), result.safe
+        raibert_map = relative[..., :2] + rotate_2d(raibert, relative[..., 2])
+        return heading_to_world(in_map_frame, map_pose), result.safe, heading_to_world(raibert_map, map_pose)
 
-    def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor):
+    def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor,
+               raibert: torch.Tensor):
         base_pose = tensordict.get(keys.BASE_POSE)
         tensordict.set(keys.FOOT_TARGET_WORLD, world.clone())
         tensordict.set(keys.FOOT_TARGET, world_to_heading(world, base_pose))
         tensordict.set(keys.FOOT_TARGET_SAFE, safe.clone())
+        tensordict.set(keys.FOOT_RAIBERT_WORLD, raibert.clone())
         return tensordict
 
     # -- transform hooks
@@ -359,25 +384,40 @@ class FootholdPlanner(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        world, safe = self.plan(tensordict_reset)
+        world, safe, raibert = self.plan(tensordict_reset)
         mask = _reset_mask(tensordict, batch, world.device)
+        feet = tensordict_reset.get(keys.FOOT_POS, None)
         if self._target_world is None or self._target_world.shape[:-2] != batch:
-            self._target_world, self._safe = world, safe
+            self._target_world, self._safe, self._raibert_world = world, safe, raibert
+            self._liftoff = None if feet is None else feet[..., :2].clone()
+            self._was_swing = _get(tensordict_reset, keys.FOOT_SWING).clone()
         else:
+            if feet is not None and self._liftoff is not None:
+                self._liftoff = torch.where(mask[..., None, None], feet[..., :2], self._liftoff)
+            self._was_swing = torch.where(mask[..., None], _get(tensordict_reset, keys.FOOT_SWING),
+                                          self._was_swing)
             self._target_world = torch.where(mask[..., None, None], world, self._target_world)
             self._safe = torch.where(mask[..., None], safe, self._safe)
-        return self._write(tensordict_reset, self._target_world, self._safe)
+            self._raibert_world = torch.where(mask[..., None, None], raibert, self._raibert_world)
+        return self._write(tensordict_reset, self._target_world, self._safe, self._raibert_world)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._target_world is None:
             raise RuntimeError("FootholdPlanner: reset the environment before stepping it")
-        world, safe = self.plan(next_tensordict)
         swing = _get(next_tensordict, keys.FOOT_SWING)
+        feet = next_tensordict.get(keys.FOOT_POS, None)
+        if feet is not None and self._liftoff is not None:
+            # a swing starts where its foot is when the schedule lifts it; stance feet would start
+            # where they stand
+            self._liftoff = torch.where((swing & self._was_swing)[..., None], self._liftoff, feet[..., :2])
+        self._was_swing = swing.clone()
+        world, safe, raibert = self.plan(next_tensordict, self._liftoff)
         late = _get(next_tensordict, keys.SWING_PROGRESS) >= self.config.freeze_progress
         hold = ~swing | late
         self._target_world = torch.where(hold[..., None], self._target_world, world)
         self._safe = torch.where(hold, self._safe, safe)
-        return self._write(next_tensordict, self._target_world, self._safe)
+        self._raibert_world = torch.where(hold[..., None], self._raibert_world, raibert)
+        return self._write(next_tensordict, self._target_world, self._safe, self._raibert_world)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape, device = observation_spec.shape, observation_spec.device
@@ -387,6 +427,8 @@ class FootholdPlanner(Transform):
                                                              device=device, dtype=torch.float32)
         observation_spec[keys.FOOT_TARGET_SAFE] = Binary(n=NUM_LEGS, shape=(*shape, NUM_LEGS),
                                                          device=device, dtype=torch.bool)
+        observation_spec[keys.FOOT_RAIBERT_WORLD] = Unbounded(shape=(*shape, NUM_LEGS, 2),
+                                                              device=device, dtype=torch.float32)
         return observation_spec
 
 

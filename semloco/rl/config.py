@@ -68,6 +68,9 @@ class TrainConfig:
     """One of :data:`semloco.rl.task.ABLATIONS`, or None for the full method."""
     checkpoint_every: int = 25
     """Iterations between checkpoints (one is also written at the end of every stage)."""
+    snapshot_every_steps: int = 0
+    """Env steps between weights-only snapshots ``snapshots/<stage>_<env steps>.pt`` kept for
+    learning curves measured by evaluation (``analysis/avoidance_curve.py``); 0 keeps none."""
     probe_seconds: float = 10.0
     """At each stage's end, walk fresh envs at a fixed 0.4 m/s command for this long with the mean
     action and record the speed and falls (0 disables)."""

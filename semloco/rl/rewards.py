@@ -45,6 +45,24 @@ def foothold_tracking_exp(foot_xy: torch.Tensor, target_xy: torch.Tensor, swing:
     return (swing * torch.exp(-(foot_xy - target_xy).square().sum(-1) / sigma)).sum(-1)
 
 
+def foothold_touchdown_exp(foot_xy: torch.Tensor, target_xy: torch.Tensor, touchdown: torch.Tensor,
+                           sigma: float) -> torch.Tensor:
+    """Σ_i touchdown_i · exp(-‖p_foot,i - P_target,i‖² / σ): paid once per footstep, on the step the
+    foot lands, for where it landed (σ in m²; (2 cm)² makes a 2 cm miss worth e⁻¹ of a hit).
+
+    ``foot_xy``, ``target_xy`` ``[N, 4, 2]`` world, ``touchdown`` ``[N, 4]`` (0/1).
+    """
+    return (touchdown * torch.exp(-(foot_xy - target_xy).square().sum(-1) / sigma)).sum(-1)
+
+
+def foothold_late_swing_exp(foot_xy: torch.Tensor, target_xy: torch.Tensor, swing_progress: torch.Tensor,
+                            sigma: float, start: float) -> torch.Tensor:
+    """r_sem counted only from φ_swing ≥ ``start`` on: ``Σ_i 1[φ_i ≥ start] · exp(-‖p - P‖² / σ)``,
+    the part of the swing where the foot should already be over its target (σ in m²)."""
+    late = (swing_progress >= start).to(foot_xy.dtype)
+    return (late * torch.exp(-(foot_xy - target_xy).square().sum(-1) / sigma)).sum(-1)
+
+
 # ------------------------------------------------------------------------------ penalty terms
 def foot_clearance_relu(foot_height: torch.Tensor, reference: torch.Tensor, swing: torch.Tensor) -> torch.Tensor:
     """``Σ_i swing_i · max(0, z_ref,i - z_i)²``: only a swing foot *below* its reference costs.
@@ -130,6 +148,8 @@ CONTEXT_FIELDS: dict[str, str] = {
     "foot_xy": "[N, 4, 2] foot positions, world (m)",
     "target_xy": "[N, 4, 2] planned footholds, world (m)",
     "swing": "[N, 4] scheduled swing (0/1)",
+    "swing_progress": "[N, 4] φ_swing in [0, 1] (0 in stance)",
+    "touchdown": "[N, 4] the foot landed on this step: floor contact after ≥ 2 steps without (0/1)",
     "foot_height": "[N, 4] sole height above the floor (m)",
     "clearance_reference": "[N, 4] z_ref = s·sqrt(sin(π φ)) + δz (m)",
     "strict_reference": "[N, 4] s·sin(π φ) (m)",
@@ -183,10 +203,15 @@ def _term(fn, weight, *inputs, **params) -> RewardTerm:
 
 
 def default_primary() -> tuple[RewardTerm, ...]:
+    """The paper's r_primary (velocity tracking and r_sem over the swing), then two placement
+    terms off by default (weight 0) that the avoidance experiments turn on: the touchdown
+    reward and r_sem counted in the late swing only."""
     return (
         _term(velocity_tracking_exp, 1.0, "lin_vel_xy", "command_xy", "ang_vel_z", "command_z",
               sigma_lin=0.25, sigma_ang=0.25),
         _term(foothold_tracking_exp, 1.0, "foot_xy", "target_xy", "swing", sigma=0.01),
+        _term(foothold_touchdown_exp, 0.0, "foot_xy", "target_xy", "touchdown", sigma=0.0004),
+        _term(foothold_late_swing_exp, 0.0, "foot_xy", "target_xy", "swing_progress", sigma=0.0025, start=0.6),
     )
 
 

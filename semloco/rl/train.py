@@ -166,6 +166,12 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
                     break
             if trainer.iterations % cfg.checkpoint_every == 0:
                 _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+            every = cfg.snapshot_every_steps
+            if every > 0 and trainer.env_steps // every > (trainer.env_steps - trainer.frames_per_batch) // every:
+                snapshot = out / "snapshots" / f"{st.name}_{trainer.env_steps:09d}.pt"
+                snapshot.parent.mkdir(exist_ok=True)
+                _checkpoint(snapshot, cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+                slim_checkpoint(snapshot, snapshot)
         bar.close()
         if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
             _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)

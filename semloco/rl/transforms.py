@@ -180,6 +180,9 @@ class PrivilegedObservation(Transform):
 
 
 # ------------------------------------------------------------------------------ reward
+TOUCHDOWN_AIR_STEPS = 2
+"""A foot lands when it touches the floor after at least this many policy steps without (the
+benchmark's footstep rule, ``min_air_steps``)."""
 REWARD_TERMS = "reward_terms"
 """Nested key under which :class:`MultiplicativeReward` writes every term ``[N, 1]``."""
 
@@ -207,11 +210,22 @@ class MultiplicativeReward(Transform):
         self.register_buffer("_lower", lo)
         self.register_buffer("_upper", hi)
         self.register_buffer("_previous_action", None)
+        self.register_buffer("_air_steps", None)   # [N, 4] steps each foot has been off the floor
         self.nan_counts = {name: 0 for name in config.term_names}
 
-    def context(self, td: TensorDictBase, action: torch.Tensor) -> "_Context":
+    def context(self, td: TensorDictBase, action: torch.Tensor,
+                touchdown: torch.Tensor | None = None) -> "_Context":
         return _Context(td, action, self._previous_action, self._lower, self._upper,
-                        self.config.clearance_margin)
+                        self.config.clearance_margin, touchdown)
+
+    def _touchdown(self, td: TensorDictBase) -> torch.Tensor:
+        """Feet landing on this step, ``[N, 4]`` float, and the air-time update behind it."""
+        contact = td.get(keys.FOOT_CONTACT).bool()
+        if self._air_steps is None or self._air_steps.shape != contact.shape:
+            self._air_steps = torch.zeros(contact.shape, dtype=torch.long)
+        landed = contact & (self._air_steps >= TOUCHDOWN_AIR_STEPS)
+        self._air_steps = torch.where(contact, torch.zeros_like(self._air_steps), self._air_steps + 1)
+        return landed.float()
 
     def _evaluate(self, ctx: "_Context", n: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         terms: dict[str, torch.Tensor] = {}
@@ -243,7 +257,7 @@ class MultiplicativeReward(Transform):
         action = tensordict.get("action").detach().float()
         if self._previous_action is None or self._previous_action.shape[0] != n:
             self._previous_action = torch.zeros_like(action)
-        reward, terms = self._evaluate(self.context(next_tensordict, action), n)
+        reward, terms = self._evaluate(self.context(next_tensordict, action, self._touchdown(next_tensordict)), n)
         self._previous_action = action.clone()
         next_tensordict.set("reward", reward[:, None])
         for name, v in terms.items():
@@ -254,7 +268,10 @@ class MultiplicativeReward(Transform):
         n = tensordict_reset.batch_size[0]
         if self._previous_action is None or self._previous_action.shape[0] != n:
             self._previous_action = torch.zeros(n, robot.NUM_JOINTS)
-        self._previous_action[_reset_mask(tensordict, n)] = 0.0
+        mask = _reset_mask(tensordict, n)
+        self._previous_action[mask] = 0.0
+        if self._air_steps is not None and self._air_steps.shape[0] == n:
+            self._air_steps[mask] = 0                 # a reset robot stands: its first contact is no footstep
         for name in self.term_names:
             tensordict_reset.set((REWARD_TERMS, name), torch.zeros(n, 1))
         return tensordict_reset
@@ -274,10 +291,15 @@ class MultiplicativeReward(Transform):
 class _Context:
     """Lazily computed named tensors for the reward terms (each computed at most once)."""
 
-    def __init__(self, td, action, previous_action, lower, upper, clearance_margin):
+    def __init__(self, td, action, previous_action, lower, upper, clearance_margin, touchdown=None):
         self.td, self.action, self.previous_action = td, action, previous_action
         self.lower, self.upper, self.margin = lower, upper, clearance_margin
         self._cache: dict[str, torch.Tensor] = {}
+        if touchdown is not None:
+            self._cache["touchdown"] = touchdown
+
+    def _touchdown(self):
+        raise KeyError("touchdown: the reward transform computes it while stepping (no step yet)")
 
     def __getitem__(self, name: str) -> torch.Tensor:
         if name not in self._cache:
@@ -296,6 +318,7 @@ class _Context:
     def _foot_xy(self): return self.td.get(keys.FOOT_POS)[..., :2]
     def _target_xy(self): return self.td.get(keys.FOOT_TARGET_WORLD)
     def _swing(self): return self.td.get(keys.FOOT_SWING).float()
+    def _swing_progress(self): return self.td.get(keys.SWING_PROGRESS)
     def _foot_height(self): return self.td.get(keys.FOOT_POS)[..., 2] - robot.FOOT_RADIUS
     def _swing_height(self): return split_behaviour(self.td.get(keys.BEHAVIOUR)).swing_height[:, None]
     def _clearance_reference(self):
