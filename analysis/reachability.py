@@ -12,9 +12,9 @@ leg IK + damped least squares under the joint ranges, knee above its foot and ab
   robot; ``raibert_footholds`` + ``search_footholds`` pick each foot's target in the touchdown
   heading frame. Each target is checked at touchdown (base at the sampled height, level) and at
   lift-off (the same world foothold after the base has followed the command for the stance time).
-* **scripted-gait rollouts**: the scripted walk (:mod:`semloco.scripted`) stepping onto the
-  planner's targets among virtual obstacles at each density; every target is checked at the
-  step its foot touches down, against the base's actual height and tilt.
+* **planned-walk rollouts**: the scripted walk placing each foot closed loop on the planner's
+  targets (:class:`semloco.scripted.PlannedWalk`) among virtual obstacles at each density; every
+  target is checked at the step its foot touches down, against the base's actual height and tilt.
 
 Prints a summary, writes ``reachability.png`` (each leg's reachable ground region in the heading
 frame at ``--base-height``, the planner's search grid at the nominal command and the chosen
@@ -218,9 +218,9 @@ def check_rollouts(kin: Go2Kinematics, densities, num_envs: int, seconds: float,
     checked at the step its foot touches down (schedule), in the base's actual pose. Envs that
     terminate stop counting."""
     from semloco.envs import EnvConfig
-    from semloco.scripted import ScriptedWalk, make_scripted_env
+    from semloco.scripted import PlannedWalk, make_scripted_env
 
-    policy = ScriptedWalk(follow_planner=True, kinematics=kin)
+    policy = PlannedWalk(kinematics=kin)
     steps = int(round(seconds / robot.POLICY_DT))
     out = {}
     for density in densities:
@@ -420,7 +420,7 @@ def main(argv=None) -> int:
     print(f"overall {overall:.4f}")
     if "rollout" in result:
         for d, r in result["rollout"].items():
-            print(f"scripted walk at density {d}: {r['touchdowns']} touchdowns, reachable "
+            print(f"planned walk at density {d}: {r['touchdowns']} touchdowns, reachable "
                   f"{r['reachable_fraction']}, min margin {r['min_margin_rad']} rad, mean base height "
                   f"{r['mean_base_height']} m, {r['terminated_envs']} envs terminated")
     nominal, sampled = result["grid"]["nominal"], result["grid"]["sampled"]

@@ -404,7 +404,15 @@ class PlannedWalk(ScriptedWalk):
     moved at its measured velocity; a swing leg also gets its own gravity torque fed forward, and
     ``swing_feedback ×`` the foot's current distance from its swing point is added to the aim (the
     soft servo's steady error). Until the planner starts the swing (its schedule lags this walk's
-    ``phase_lead``) the swing aims at the open-loop touchdown point.
+    ``phase_lead``) the swing aims at the open-loop touchdown point. The body sways towards the
+    support the feet actually give (stance feet where they stand, swing feet where they will
+    land), not the nominal one: with the planner's displaced footholds the nominal sway let 25 %
+    of the track trials at ρ = 10 fall.
+
+    ``step_over=True`` raises each swing's apex over the tallest box on its straight way
+    (:func:`semloco.planning.corridor_height`, + ``step_over_clearance``, at most ``max_apex``):
+    measured on the track (virtual, ρ = 10, 20 trials) it lowered C from 11.7 to 10.1 % at the
+    cost of 40 % of the successes (the soft servo's walk tips over on high steps), so it is off.
 
     Reads ``gait_phase`` or ``step_count``, ``command``, ``base_pos [N, 3]``, ``base_quat [N, 4]``,
     ``foot_pos [N, 4, 3]``, ``foot_target_world [N, 4, 2]`` and ``foot_swing [N, 4]``; writes
@@ -422,8 +430,7 @@ class PlannedWalk(ScriptedWalk):
 
     def __init__(self, config: ScriptedWalkConfig = PLANNED_WALK_CONFIG, *,
                  kinematics: Go2Kinematics | None = None, swing_feedback: float = 0.7,
-                 step_over: bool = True, step_over_clearance: float = 0.03, max_apex: float = 0.16,
-                 upright: float = 0.0):
+                 step_over: bool = False, step_over_clearance: float = 0.03, max_apex: float = 0.16):
         super().__init__(config, kinematics=kinematics)
         if not swing_feedback >= 0:
             raise ValueError(f"swing_feedback must be >= 0, got {swing_feedback}")
@@ -434,9 +441,6 @@ class PlannedWalk(ScriptedWalk):
         self.step_over = bool(step_over)
         self.step_over_clearance = float(step_over_clearance)
         self.max_apex = float(max_apex)
-        if not 0.0 <= upright < 0.5:
-            raise ValueError(f"upright must lie in [0, 0.5), got {upright}")
-        self.upright = float(upright)
         self.in_keys = [keys.STEP_COUNT, keys.COMMAND, keys.BASE_POS, keys.BASE_QUAT, keys.BASE_LIN_VEL, keys.FOOT_POS,
                         keys.FOOT_TARGET_WORLD, keys.FOOT_RAIBERT_WORLD, keys.FOOT_SWING]
         self._liftoff: torch.Tensor | None = None      # [N, 4, 2] world xy where each swing began
@@ -520,10 +524,7 @@ class PlannedWalk(ScriptedWalk):
 
         def swing_points(shift):
             progress = ((phi + shift - c.duty) / (1.0 - c.duty)).clamp(0.0, 1.0)
-            # horizontal progress waits for the foot to rise and is done before it comes down:
-            # a cosine over the middle of the swing, so the foot leaves and meets the floor upright
-            u = ((progress - self.upright) / (1.0 - 2.0 * self.upright)).clamp(0.0, 1.0)
-            s_ = (0.5 - 0.5 * torch.cos(torch.pi * u))[..., None]
+            s_ = (0.5 - 0.5 * torch.cos(torch.pi * progress))[..., None]
             xy = self._liftoff + (end_w - self._liftoff) * s_
             # ends as deep below the floor as the stance line starts: the foot lands on time
             z = (robot.FOOT_RADIUS - c.stance_depth * s_[..., 0]

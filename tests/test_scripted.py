@@ -250,3 +250,42 @@ def test_follows_the_planner_among_virtual_obstacles():
     planner = FootholdPlannerConfig()
     assert offsets.abs().max() < (planner.grid_size - 1) / 2 * planner.resolution + 0.03
     assert math.isfinite(float(offsets.sum()))
+
+
+# ---------------------------------------------------------------------------- planned walk
+def _touchdown_errors(policy, env_config, steps=300, skip=50):
+    from semloco.benchmark.metrics import FootstepCounter
+
+    env = make_scripted_env(policy.config, env_config)
+    n = env_config.num_envs
+    td = env.reset()
+    counter, errors, fell, speed = FootstepCounter(n), [], torch.zeros(n, dtype=torch.bool), []
+    for i in range(steps):
+        td = env.step(policy(td))["next"]
+        fell |= td["terminated"].reshape(-1)
+        events = counter.update(td[keys.FOOT_CONTACT], td[keys.FOOT_OBSTACLE_CONTACT])
+        if i >= skip:
+            miss = (td[keys.FOOT_POS][..., :2] - td[keys.FOOT_TARGET_WORLD]).norm(dim=-1)
+            errors.append(miss[events.touchdown])
+            speed.append(td[keys.BASE_LIN_VEL][:, 0].mean())
+    env.close()
+    return torch.cat(errors), fell, float(torch.stack(speed).mean())
+
+
+def test_planned_walk_lands_on_its_targets_on_flat_ground():
+    from semloco.scripted import PlannedWalk
+
+    errors, fell, speed = _touchdown_errors(PlannedWalk(), EnvConfig(num_envs=6, obstacle_mode="none", seed=1,
+                                                                     nthread=2))
+    assert not fell.any() and errors.numel() > 200
+    assert float(errors.median()) <= 0.015                      # the open-loop walk misses by ~5 cm
+    assert 0.3 < speed < 0.5                                     # at the 0.4 m/s command
+
+
+def test_planned_walk_needs_the_planner_keys():
+    from semloco.scripted import PlannedWalk
+
+    with pytest.raises(KeyError, match="foot_target_world"):
+        PlannedWalk()(state(2))
+    with pytest.raises(ValueError, match="swing_feedback"):
+        PlannedWalk(swing_feedback=-1.0)

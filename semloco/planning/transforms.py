@@ -221,10 +221,12 @@ class FootholdPlannerConfig:
     safety_margin: float = DEFAULT_SAFETY_MARGIN
     """Room for tracking error beyond the foot radius (m): a safe target lies at least
     ``foot_radius + safety_margin`` from every obstacle (the argmin of J sits on that boundary)."""
-    step_height: float | None = 0.05
-    """Boxes taller than this (m) must not lie on a swing's straight way from its lift-off to the
+    step_height: float | None = None
+    """Boxes taller than this (m) should not lie on a swing's straight way from its lift-off to the
     candidate (``footholds.SwingCheck``): the foot would have to clear them higher than the gait
-    lifts. ``None`` checks landing points only (the paper's planner). Box obstacles only."""
+    lifts. ``None`` (the default) checks landing points only, as the paper's planner does: the
+    veto lowered the planned walk's C by under a point and cost it successes (``docs/planning.md``).
+    Box obstacles only."""
     reach_veto: bool = True
     """Never choose a candidate the leg cannot reach, at touchdown (base at the behaviour's
     height, level) or at lift-off (after the stance time at the command): the reachable-region
