@@ -50,7 +50,7 @@ def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))  # written atomically
 
 
-def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
+def test_slim_copy_serves_evaluation_but_not_resume(tmp_path, capsys):
     from semloco.benchmark.policies import load_policy
     from semloco.rl.train import main, slim_checkpoint
 
@@ -62,8 +62,9 @@ def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
     for k, v in full["trainer"]["actor"].items():
         assert torch.equal(v, small["trainer"]["actor"][k])
     assert load_policy(f"tiny={slim}").name == "tiny"
-    with pytest.raises(SystemExit, match="slim"):
+    with pytest.raises(SystemExit) as exit_:
         main(["--resume", str(slim)])
+    assert exit_.value.code == 2 and "slim" in capsys.readouterr().err
 
 
 def test_bad_overrides_are_named():

@@ -31,19 +31,26 @@ Examples::
 Writes into ``--out``: ``results.json`` (``{policy: {"10": {"D": m, "S": %, "C": %, ...}}}``),
 ``results.csv``, ``results.png``, ``trials.csv`` (one row per trial), ``protocol.json``, and with
 ``--log-trajectories`` one trajectory log per policy and density under ``trajectories/``
-(:mod:`semloco.trajlog`).
+(:mod:`semloco.trajlog`). Each finished (policy, density) cell is written to ``cells/`` as it
+completes (and the results files refreshed); the same command run again with the same ``--out``
+runs only the cells still missing, and refuses a folder evaluated under another protocol.
+
+Every input (flags, protocol, checkpoints, ``--out``, ``--video``) is checked before the first
+trial; an input error is one line naming the flag, exit code 2.
 """
 
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 from pathlib import Path
 
+from semloco.benchmark.cells import check_cells
 from semloco.benchmark.policies import load_policy, unique_names
-from semloco.benchmark.protocol import PAPER_DENSITIES, Protocol
+from semloco.benchmark.protocol import PAPER_DENSITIES, Protocol, density_key
 from semloco.benchmark.report import (
     format_table,
     merge_results,
@@ -52,18 +59,25 @@ from semloco.benchmark.report import (
 )
 from semloco.benchmark.runner import Evaluation, evaluate, slug
 from semloco.benchmark.video import render_video
+from semloco.cli import Parser, check_int, input_errors, writable_dir, writable_file
+
+PROTOCOL_FLAGS = {"densities": "--densities", "trials": "--trials", "forward_speed": "--speed",
+                  "time_limit_s": "--time-limit", "heading_gain": "--heading-gain",
+                  "lateral_gain": "--lateral-gain", "obstacle_mode": "--obstacle-mode", "layout_seed": "--seed"}
+"""Protocol field → the flag that sets it (errors name the flag)."""
 
 
 # ------------------------------------------------------------------------------ CLI
 def main(argv=None) -> Evaluation | None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="python -m semloco.benchmark", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", "--checkpoint", dest="policies", action="append", default=[], metavar="SPEC",
                    help="stand, blind-walk, a checkpoint path or NAME=PATH (repeat for several)")
     p.add_argument("--densities", type=float, nargs="+", default=list(PAPER_DENSITIES), metavar="RHO")
     p.add_argument("--trials", type=int, default=500, help="trials per density (default 500)")
-    p.add_argument("--out", type=Path, default=Path("runs/eval"))
+    p.add_argument("--out", type=Path, default=Path("runs/eval"),
+                   help="output folder; rerun with the same one to finish an interrupted evaluation")
     p.add_argument("--num-envs", type=int, default=250, help="envs run at once (default 250)")
-    p.add_argument("--nthread", type=int, default=None, help="MuJoCo rollout threads (default: all cores)")
+    p.add_argument("--nthread", type=int, default=None, help="MuJoCo rollout threads, >= 1 (default: all cores)")
     p.add_argument("--seed", type=int, default=0, help="layout family and env seed (default 0)")
     p.add_argument("--time-limit", type=float, default=Protocol.time_limit_s, help="seconds per trial")
     p.add_argument("--speed", type=float, default=Protocol.forward_speed, help="forward command (m/s)")
@@ -83,32 +97,24 @@ def main(argv=None) -> Evaluation | None:
                         "policies where given; runs nothing")
     a = p.parse_args(argv)
     if a.merge is not None:
-        if a.policies:
-            p.error("--merge combines finished evaluations; give no --policy with it")
-        try:
+        with input_errors(p):
+            if a.policies:
+                raise ValueError("--merge: combines finished evaluations; give no --policy with it")
             specs = [parse_merge_spec(spec) for spec in a.merge]
+            writable_dir(a.out, "--out")
             summaries = merge_results([d for d, _ in specs], a.out, [r for _, r in specs])
-        except ValueError as e:
-            p.error(str(e))
         densities = tuple(json.loads((a.out / "protocol.json").read_text())["densities"])
         print(format_table(summaries, densities))
         print(f"\nmerged into {a.out}/")
         return None
-    if not a.policies:
-        p.error("give at least one --policy (stand, blind-walk, or a checkpoint path)")
-    try:
-        protocol = Protocol(densities=tuple(a.densities), trials=a.trials, forward_speed=a.speed,
-                            time_limit_s=a.time_limit, obstacle_mode=a.obstacle_mode, layout_seed=a.seed,
-                            heading_gain=a.heading_gain, lateral_gain=a.lateral_gain)
-        policies = [load_policy(s) for s in a.policies]
-        unique_names(policies)
-    except ValueError as e:
-        p.error(str(e))
-    if a.video is not None and a.video.suffix != ".mp4":
-        p.error(f"--video: {str(a.video)!r} must end in .mp4")
+    with input_errors(p):
+        protocol, policies, done = _check_inputs(a)
+    if done:
+        print(f"{a.out}: {len(done)} finished cell(s) found, running the rest", file=sys.stderr)
     result = evaluate(policies, protocol, num_envs=a.num_envs, nthread=a.nthread, seed=a.seed,
                       progress=not a.no_progress,
-                      trajectory_dir=a.out / "trajectories" if a.log_trajectories else None)
+                      trajectory_dir=a.out / "trajectories" if a.log_trajectories else None,
+                      out=a.out, on_cell=lambda partial: write_results(partial, a.out, plot=False))
     paths = write_results(result, a.out)
     print()
     print(format_table(result.summaries, protocol.densities))
@@ -120,6 +126,35 @@ def main(argv=None) -> Evaluation | None:
             render_video(policy, protocol, density, a.video_trial, path, nthread=a.nthread, seed=a.seed)
             print(f"video: {path}")
     return result
+
+
+def _check_inputs(a):
+    """``(protocol, policies, finished cells)``, every flag checked before any trial runs."""
+    if not a.policies:
+        raise ValueError("--policy: give at least one (stand, blind-walk, or a checkpoint path)")
+    check_int("--num-envs", a.num_envs, 1)
+    if a.nthread is not None:
+        check_int("--nthread", a.nthread, 1)
+    try:
+        protocol = Protocol(densities=tuple(a.densities), trials=a.trials, forward_speed=a.speed,
+                            time_limit_s=a.time_limit, obstacle_mode=a.obstacle_mode, layout_seed=a.seed,
+                            heading_gain=a.heading_gain, lateral_gain=a.lateral_gain)
+    except ValueError as e:
+        field, _, rest = str(e).partition(":")
+        raise ValueError(f"{PROTOCOL_FLAGS.get(field, field)}:{rest}") from None
+    if a.video is not None:
+        writable_file(a.video, "--video", (".mp4",))
+        if importlib.util.find_spec("imageio") is None:
+            raise ValueError("--video: needs imageio and imageio-ffmpeg; pip install 'semloco[video]'")
+        if a.video_density is not None and density_key(a.video_density) not in {density_key(d) for d in protocol.densities}:
+            raise ValueError(f"--video-density: {a.video_density:g} is not one of --densities")
+        check_int("--video-trial", a.video_trial, 0)
+    writable_dir(a.out, "--out")
+    if a.log_trajectories:
+        writable_dir(a.out / "trajectories", "--log-trajectories")
+    policies = [load_policy(s) for s in a.policies]
+    unique_names(policies)
+    return protocol, policies, check_cells(a.out, protocol, policies, a.seed)
 
 
 if __name__ == "__main__":

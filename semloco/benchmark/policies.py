@@ -83,20 +83,24 @@ class ActorPolicy(TensorDictModuleBase):
         return tensordict
 
 
-def load_actor(path: str | Path) -> tuple[Actor, TaskConfig, dict]:
-    """Actor, the task of its stage and the raw checkpoint of a training checkpoint ``path``."""
-    from semloco.rl.train import CHECKPOINT_FORMAT, build_config, load_checkpoint
+def load_actor(path: str | Path, flag: str = "checkpoint") -> tuple[Actor, TaskConfig, dict]:
+    """Actor, the task of its stage and the raw checkpoint of a training checkpoint ``path``.
 
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint: {str(path)!r} is not a file")
-    ck = load_checkpoint(path)
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "trainer" not in ck:
-        raise ValueError(f"checkpoint: {str(path)!r} is not a semloco training checkpoint")
-    cfg = build_config(ck["preset"], ck["overrides"], ck["ablation"], ck["seed"])
+    Raises ``ValueError`` (:class:`semloco.rl.train.CheckpointError`) naming ``flag`` when the file
+    is missing, unreadable, not a semloco checkpoint or does not fit its own config.
+    """
+    from semloco.rl.train import CheckpointError, checkpoint_config, read_checkpoint
+
+    ck = read_checkpoint(path, flag)
+    cfg = checkpoint_config(ck, flag)
     actor = Actor(cfg.networks)
-    actor.load_state_dict(ck["trainer"]["actor"])
-    return actor.eval(), cfg.stage_task(int(ck["stage"])), ck
+    try:
+        actor.load_state_dict(ck["trainer"]["actor"])
+        task = cfg.stage_task(int(ck["stage"]))
+    except (KeyError, RuntimeError, ValueError, IndexError, TypeError) as e:
+        raise CheckpointError(f"{flag}: {str(path)!r} does not fit the config it records "
+                              f"({str(e).strip().splitlines()[0][:120] if str(e).strip() else type(e).__name__})") from None
+    return actor.eval(), task, ck
 
 
 def load_policy(spec: str) -> EvalPolicy:
@@ -118,7 +122,7 @@ def load_policy(spec: str) -> EvalPolicy:
     if not Path(path).is_file():
         raise ValueError(f"policy: {spec!r} is neither a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
                          f"nor an existing checkpoint file")
-    actor, task, _ = load_actor(path)
+    actor, task, _ = load_actor(path, "--policy")
     return EvalPolicy(name, ActorPolicy(actor), task, str(path))
 
 

@@ -72,14 +72,17 @@ class Protocol:
         if not (isinstance(self.trials, int) and self.trials >= 1):
             raise ValueError(f"trials: must be an int >= 1, got {self.trials!r}")
         for name in ("forward_speed", "track_length", "track_width", "time_limit_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (_is_number(value) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
         if self.obstacle_mode not in ("rigid", "virtual"):
             raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not 'rigid' or 'virtual'")
-        if self.heading_gain < 0 or self.max_yaw_rate < 0:
-            raise ValueError("heading_gain and max_yaw_rate must be >= 0")
-        if self.lateral_gain < 0 or self.max_lateral_speed < 0:
-            raise ValueError("lateral_gain and max_lateral_speed must be >= 0")
+        for name in ("heading_gain", "max_yaw_rate", "lateral_gain", "max_lateral_speed"):
+            value = getattr(self, name)
+            if not (_is_number(value) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0 (0 turns the hold off), got {value!r}")
+        if not isinstance(self.layout_seed, int) or isinstance(self.layout_seed, bool):
+            raise ValueError(f"layout_seed: must be an int, got {self.layout_seed!r}")
         if self.min_air_steps < 1:
             raise ValueError(f"min_air_steps: must be >= 1, got {self.min_air_steps}")
 
@@ -104,6 +107,10 @@ class Protocol:
         return replace(policy_task, env=env, command=CommandConfig(fixed=(self.forward_speed, 0.0, 0.0)),
                        gait=gait, observation=replace(policy_task.observation, noise=False),
                        density=DensityConfig(enabled=False), seed=seed, slim_output=False)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def density_key(density: float) -> str:
@@ -133,9 +140,10 @@ class HeadingHold(Transform):
 
     def __init__(self, gain: float = 0.5, max_rate: float = 0.5, heading: float = 0.0,
                  lateral_gain: float = 0.0, max_lateral: float = 0.2):
-        if gain < 0 or max_rate < 0 or lateral_gain < 0 or max_lateral < 0:
-            raise ValueError(f"gain, max_rate, lateral_gain and max_lateral must be >= 0, got "
-                             f"{gain}, {max_rate}, {lateral_gain}, {max_lateral}")
+        for name, value in (("gain", gain), ("max_rate", max_rate), ("lateral_gain", lateral_gain),
+                            ("max_lateral", max_lateral), ("heading", heading)):
+            if not (math.isfinite(value) and (value >= 0 or name == "heading")):
+                raise ValueError(f"{name}: must be a finite number{'' if name == 'heading' else ' >= 0'}, got {value}")
         super().__init__(in_keys=[keys.COMMAND, keys.BASE_POSE], out_keys=[keys.COMMAND])
         self.gain, self.max_rate, self.heading = float(gain), float(max_rate), float(heading)
         self.lateral_gain, self.max_lateral = float(lateral_gain), float(max_lateral)

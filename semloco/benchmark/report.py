@@ -61,12 +61,15 @@ VERSIONS_KEY = "versions"
 of runs on one stack keeps it once, of runs on several stacks keeps each folder's)."""
 
 
-def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
-    """``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json`` and ``results.png``."""
+def write_results(result: Evaluation, out: Path, plot: bool = True) -> dict[str, Path]:
+    """``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json`` and (``plot``) ``results.png``.
+
+    Also for an unfinished evaluation (the cells done so far), as the benchmark does after each cell.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {name: out / name for name in ("results.json", "results.csv", "trials.csv", "protocol.json",
-                                           "results.png")}
+    names = ("results.json", "results.csv", "trials.csv", "protocol.json") + (("results.png",) if plot else ())
+    paths = {name: out / name for name in names}
     paths["results.json"].write_text(json.dumps(_json_ready(result.summaries), indent=1))
     protocol = {**_json_ready(asdict(result.protocol)), VERSIONS_KEY: package_versions()}
     paths["protocol.json"].write_text(json.dumps(protocol, indent=1))
@@ -82,7 +85,8 @@ def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
                     vals = [cols[c][i] for c in fields_]
                     vals[fields_.index("outcome")] = OUTCOMES[vals[fields_.index("outcome")]]
                     w.writerow([name, key] + [_csv(v) for v in vals])
-    plot_results(result.summaries, result.protocol.densities, paths["results.png"])
+    if plot:
+        plot_results(result.summaries, result.protocol.densities, paths["results.png"])
     return paths
 
 
@@ -138,6 +142,11 @@ def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | N
             diff = sorted(k for k in set(this) | set(protocol) if this.get(k) != protocol.get(k))
             raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
         found = json.loads((d / "results.json").read_text())
+        for policy, per_density in found.items():
+            missing = [density_key(x) for x in this["densities"] if density_key(x) not in per_density]
+            if missing:
+                raise ValueError(f"merge: {d} is unfinished (policy {policy!r} lacks density {', '.join(missing)}); "
+                                 f"rerun its evaluation with the same --out to finish it")
         unknown = sorted(set(rename) - set(found))
         if unknown:
             raise ValueError(f"merge: {d} has no policy {unknown[0]!r} to rename (it has {sorted(found)})")

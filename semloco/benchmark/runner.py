@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -178,17 +179,29 @@ class Evaluation:
 
 def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num_envs: int = 250,
              nthread: int | None = None, seed: int = 0, progress: bool = True,
-             trajectory_dir: Path | None = None) -> Evaluation:
+             trajectory_dir: Path | None = None, out: Path | None = None,
+             on_cell: Callable[[Evaluation], None] | None = None) -> Evaluation:
     """Evaluate ``policies`` under ``protocol``; one batched run per (policy, density).
 
     ``seed`` seeds the env and the transforms (which draw nothing random under this protocol's
     settings with ground-truth maps); the layouts depend on ``protocol.layout_seed`` only.
+
+    ``out``: each finished (policy, density) cell is written to ``out/cells/`` as it completes
+    (:mod:`semloco.benchmark.cells`), and cells already there from an earlier run under the same
+    protocol are read instead of run (a cell whose trajectory log is asked for and missing runs
+    again). ``on_cell`` is called with the evaluation so far after each cell.
     """
     from tqdm import tqdm
 
-    if num_envs < 1:
-        raise ValueError(f"num_envs: must be >= 1, got {num_envs}")
+    from semloco.benchmark import cells
+
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+    if nthread is not None and (isinstance(nthread, bool) or not isinstance(nthread, int) or nthread < 1):
+        raise ValueError(f"nthread: must be an int >= 1 (MuJoCo rollout threads) or None for all cores, "
+                         f"got {nthread!r}")
     unique_names(policies)
+    done = cells.check_cells(out, protocol, policies, seed) if out is not None else {}
     total = len(policies) * len(protocol.densities) * protocol.trials
     bar = tqdm(total=total, unit="trial", desc="evaluate", disable=not progress, dynamic_ncols=True)
     summaries: dict[str, dict[str, dict]] = {}
@@ -198,6 +211,13 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
         summaries[policy.name], records[policy.name] = {}, {}
         for density in protocol.densities:
             key = density_key(density)
+            log_path = None if trajectory_dir is None else Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
+            if (policy.name, key) in done and (log_path is None or log_path.is_file()):
+                _, rec = cells.read_cell(done[(policy.name, key)])
+                records[policy.name][key] = rec
+                summaries[policy.name][key] = summarize(rec, protocol.track_length)
+                bar.update(len(rec))
+                continue
             bar.set_postfix_str(f"{policy.name} ρ={key}")
             env = make_eval_env(policy, protocol, density, min(num_envs, protocol.trials), nthread, seed)
             recorder = None
@@ -212,9 +232,12 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
             records[policy.name][key] = rec
             summaries[policy.name][key] = summarize(rec, protocol.track_length)
             if recorder is not None:
-                path = Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
-                recorder.save(path, policy=policy.name, source=policy.source, density=float(density),
+                recorder.save(log_path, policy=policy.name, source=policy.source, density=float(density),
                               protocol=asdict(protocol), trials=rec.as_dict(), outcomes=list(OUTCOMES))
+            if out is not None:
+                cells.write_cell(out, policy, density, protocol, seed, min(num_envs, protocol.trials), rec)
+            if on_cell is not None:
+                on_cell(Evaluation(protocol, summaries, records))
     bar.close()
     return Evaluation(protocol, summaries, records)
 

@@ -149,7 +149,8 @@ class EnvConfig:
     def __post_init__(self):
         _check(isinstance(self.num_envs, int) and self.num_envs >= 1, "num_envs", "must be an int >= 1")
         _check(self.nthread >= 0, "nthread", "must be >= 0")
-        _check(self.episode_length_s > 0, "episode_length_s", "must be > 0")
+        _check(math.isfinite(self.episode_length_s) and self.episode_length_s > 0, "episode_length_s",
+               f"must be a finite number of seconds > 0, got {self.episode_length_s}")
         _check(self.obstacle_mode in OBSTACLE_MODES, "obstacle_mode",
                f"{self.obstacle_mode!r} is not one of {OBSTACLE_MODES}")
         _check(self.layout in LAYOUTS, "layout", f"{self.layout!r} is not one of {LAYOUTS}")
@@ -157,6 +158,9 @@ class EnvConfig:
                f"must be a finite number >= 0 obstacles/m², got {self.density}")
         if self.max_density is not None:
             _check(self.max_density >= self.density, "max_density", "must be >= density")
+        _check(isinstance(self.obstacle_classes, (tuple, list)), "obstacle_classes",
+               f"expected a tuple of class names, got the {type(self.obstacle_classes).__name__} "
+               f"{self.obstacle_classes!r} (write ({self.obstacle_classes!r},) for one class)")
         for name in self.obstacle_classes:
             try:
                 class_index(name)

@@ -8,7 +8,12 @@ are functions returning one; ``--set a.b=value`` overrides rebuild it with
 from __future__ import annotations
 
 import ast
+import collections.abc
 import dataclasses
+import functools
+import math
+import types
+import typing
 from dataclasses import dataclass, replace
 
 from semloco.envs import EnvConfig
@@ -149,55 +154,282 @@ PRESETS = ("smoke", "cpu", "paper")
 
 
 def apply_overrides(config, overrides: list[str]):
-    """``["ppo.learning_rate=3e-4", "stages.0.max_minutes=5"]`` applied with ``replace``."""
+    """``["ppo.learning_rate=3e-4", "stages.0.max_minutes=5"]`` applied with ``replace``.
+
+    Each value is parsed for its field's annotated type, strictly: a value that does not parse
+    (``stages.1.command_ranges=((-0.2,0.8``), an unknown field or an out-of-range index raises
+    ``ValueError`` naming the override; so does a value the dataclass's own checks reject.
+    Numbers: ``1e6`` is a valid int, ``1.5`` is not; NaN is never a value. Tuples, ``None`` and
+    nested tuples are Python literals: ``((-0.2, 0.8), (-0.2, 0.2), (-0.5, 0.5))``.
+    """
     for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r}: expected key=value")
+        if not isinstance(item, str) or "=" not in item:
+            raise ValueError(f"override {item!r}: expected key=value, e.g. ppo.learning_rate=3e-4")
         path, raw = item.split("=", 1)
-        config = _replace_path(config, path.strip().split("."), raw.strip(), path)
+        path = path.strip()
+        if not path or any(not part for part in path.split(".")):
+            raise ValueError(f"override {item!r}: expected key=value with a dotted field path")
+        try:
+            config = _replace_path(config, path.split("."), raw.strip(), path)
+        except ValueError as e:
+            message = str(e)
+            raise ValueError(message if message.startswith("override ") else f"override {path!r}: {message}") from None
     return config
 
 
-def _replace_path(obj, path: list[str], raw: str, full: str):
+def _replace_path(obj, path: list[str], raw: str, full: str, hint=None):
     head, rest = path[0], path[1:]
     if isinstance(obj, tuple):
-        try:
-            i = int(head)
-        except ValueError:
-            raise ValueError(f"override {full!r}: {head!r} is not an index") from None
+        if not head.isdigit():
+            raise ValueError(f"override {full!r}: {head!r} is not an index (0 … {len(obj) - 1})")
+        i = int(head)
+        if i >= len(obj):
+            raise ValueError(f"override {full!r}: index {i} is out of range ({len(obj)} entries)")
         items = list(obj)
-        items[i] = _replace_path(items[i], rest, raw, full) if rest else _coerce(items[i], raw, full)
+        element = _tuple_element_type(hint, i)
+        items[i] = (_replace_path(items[i], rest, raw, full, element) if rest
+                    else _coerce(items[i], raw, full, element))
         return tuple(items)
-    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in dataclasses.fields(obj)}:
-        names = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else []
+    if not dataclasses.is_dataclass(obj):
+        what = "None" if obj is None else type(obj).__name__
+        raise ValueError(f"override {full!r}: {head!r} reaches into a {what} value, which has no fields")
+    names = [f.name for f in dataclasses.fields(obj)]
+    if head not in names:
         raise ValueError(f"override {full!r}: no field {head!r} (fields: {', '.join(names)})")
     current = getattr(obj, head)
-    new = _replace_path(current, rest, raw, full) if rest else _coerce(current, raw, full)
-    return replace(obj, **{head: new})
+    hint = _field_types(type(obj))[head]
+    new = _replace_path(current, rest, raw, full, hint) if rest else _coerce(current, raw, full, hint)
+    try:
+        return replace(obj, **{head: new})
+    except (ValueError, TypeError) as e:
+        message = str(e)
+        if message.startswith(f"{head}:"):  # the dataclass named the field already
+            message = message[len(head) + 1:].lstrip()
+        raise ValueError(f"override {full!r}: {message}") from None
 
 
-def _coerce(current, raw: str, full: str):
-    if isinstance(current, bool):
+@functools.lru_cache(maxsize=None)
+def _field_types(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _tuple_element_type(hint, index: int):
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return args[0]
+        if index < len(args):
+            return args[index]
+    return None
+
+
+def _coerce(current, raw: str, full: str, hint=None):
+    """``raw`` (command-line text) as a value of the field's type ``hint``."""
+    if hint is None:  # no annotation reached (not for our dataclasses): judge by the current value
+        hint = typing.Any if current is None or isinstance(current, tuple) else type(current)
+    if dataclasses.is_dataclass(hint) or (dataclasses.is_dataclass(current) and not _is_union(hint)):
+        fields_ = ", ".join(f.name for f in dataclasses.fields(current if current is not None else hint))
+        raise ValueError(f"override {full!r}: is a group of fields; set one of them ({fields_})")
+    try:
+        return _from_text(hint, raw)
+    except _NoParse as e:
+        raise ValueError(f"override {full!r}: expected {_type_name(hint)}, got {raw!r} ({e})") from None
+
+
+class _NoParse(Exception):
+    """What was expected, for the error message."""
+
+
+def _is_union(hint) -> bool:
+    return typing.get_origin(hint) in (typing.Union, types.UnionType)
+
+
+def _from_text(hint, raw: str):
+    if _is_union(hint):
+        arms = typing.get_args(hint)
+        if type(None) in arms and raw == "None":
+            return None
+        error = _NoParse("matches no arm")
+        for arm in arms:
+            if arm is type(None):
+                continue
+            try:
+                return _from_text(arm, raw)
+            except _NoParse as e:
+                error = e
+        raise error
+    if hint is str:
+        return raw
+    if typing.get_origin(hint) is typing.Literal:
+        if raw in typing.get_args(hint):
+            return raw
+        raise _NoParse("not one of the choices")
+    if hint is bool:
         if raw.lower() in ("1", "true", "yes"):
             return True
         if raw.lower() in ("0", "false", "no"):
             return False
-        raise ValueError(f"override {full!r}: expected a boolean")
-    if isinstance(current, int) and not isinstance(current, bool):
-        return int(float(raw))
-    if isinstance(current, float):
-        return float(raw)
-    if current is None or isinstance(current, str):
-        if raw == "None":
-            return None
-        if current is None and raw[:1] in "([{0123456789-.":
-            try:
-                return ast.literal_eval(raw)
-            except (ValueError, SyntaxError):
-                pass
-        return raw
+        raise _NoParse("not true/false/yes/no/1/0")
+    if hint is int:
+        try:
+            return int(raw)
+        except ValueError:
+            pass
+        try:
+            value = float(raw)
+        except ValueError:
+            raise _NoParse("not a number") from None
+        if math.isfinite(value) and value == int(value):
+            return int(value)
+        raise _NoParse("not a whole number")
+    if hint is float:
+        try:
+            value = float(raw)
+        except ValueError:
+            raise _NoParse("not a number") from None
+        if math.isnan(value):
+            raise _NoParse("NaN is never a value")
+        return value
+    if typing.get_origin(hint) is collections.abc.Callable:
+        raise _NoParse("a function cannot be set from the command line")
     try:
-        return ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        raise ValueError(f"override {full!r}: cannot parse {raw!r}") from None
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        if hint is typing.Any:
+            return raw
+        raise _NoParse("not a Python literal: check the brackets and commas") from None
+    return _check_literal(hint, value)
 
+
+def _check_literal(hint, value):
+    """``value`` (from ``ast.literal_eval``) checked against ``hint``, tuples normalised."""
+    if hint is typing.Any:
+        return value
+    if _is_union(hint):
+        for arm in typing.get_args(hint):
+            try:
+                return _check_literal(arm, value)
+            except _NoParse:
+                continue
+        raise _NoParse(f"{value!r} is not a {_type_name(hint)}")
+    if hint is type(None):
+        if value is None:
+            return None
+        raise _NoParse(f"{value!r} is not None")
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, (tuple, list)):
+            raise _NoParse(f"{value!r} is not a tuple")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_check_literal(args[0], v) for v in value)
+        if len(value) != len(args):
+            raise _NoParse(f"{value!r} has {len(value)} entries, expected {len(args)}")
+        return tuple(_check_literal(a, v) for a, v in zip(args, value))
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise _NoParse(f"{value!r} is not a dict")
+        args = typing.get_args(hint)
+        if args:
+            return {_check_literal(args[0], k): _check_literal(args[1], v) for k, v in value.items()}
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+            raise _NoParse(f"{value!r} is not a number")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _NoParse(f"{value!r} is not an integer")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise _NoParse(f"{value!r} is not True/False")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise _NoParse(f"{value!r} is not a string")
+        return value
+    if typing.get_origin(hint) is typing.Literal:
+        if value in typing.get_args(hint):
+            return value
+        raise _NoParse(f"{value!r} is not one of the choices")
+    raise _NoParse("this type cannot be set from the command line")
+
+
+def _type_name(hint) -> str:
+    if isinstance(hint, type) and typing.get_origin(hint) is None:
+        return hint.__name__
+    return str(hint).replace("typing.", "").replace("semloco.", "")
+
+
+def config_diff(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths of the leaf fields where two configs of the same shape differ."""
+    if dataclasses.is_dataclass(a) and type(a) is type(b):
+        out = []
+        for f in dataclasses.fields(a):
+            out += config_diff(getattr(a, f.name), getattr(b, f.name), f"{prefix}{f.name}.")
+        return out
+    if (isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b)
+            and any(dataclasses.is_dataclass(x) for x in a)):
+        out = []
+        for i, (x, y) in enumerate(zip(a, b)):
+            out += config_diff(x, y, f"{prefix}{i}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+RESUMABLE_FIELDS = ("checkpoint_every", "probe_seconds", "torch_threads", "nthread")
+"""Fields a ``--resume`` may change: bookkeeping and threads, nothing the saved state depends on."""
+RESUMABLE_STAGE_FIELDS = ("max_env_steps", "max_minutes", "stop_when_converged", "converged_velocity_ratio",
+                          "converged_fall_rate")
+"""Fields of any stage a ``--resume`` may change (budgets and the stopping rule); every field of a
+stage that has not started yet may change too."""
+
+
+def resume_conflicts(before: TrainConfig, after: TrainConfig, stage: int) -> list[str]:
+    """Fields where ``after`` differs from ``before`` that a run resumed in stage ``stage`` cannot take."""
+    bad = []
+    for path in config_diff(before, after):
+        parts = path.split(".")
+        if path in RESUMABLE_FIELDS:
+            continue
+        if parts[0] == "stages" and len(parts) >= 3:
+            if int(parts[1]) > stage or parts[2] in RESUMABLE_STAGE_FIELDS:
+                continue
+        bad.append(path)
+    return bad
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Build every active stage's task (each dataclass checks its fields) before any work; raise
+    ``ValueError`` naming the stage and field."""
+    if not cfg.stages:
+        raise ValueError("stages: a run needs at least one stage")
+    if not cfg.active_stages():
+        raise ValueError(f"ablation {cfg.ablation!r} leaves no stage to train")
+    names = [st.name for st in cfg.stages]
+    if len(set(names)) != len(names):
+        raise ValueError(f"stages: stage names must differ (they name the checkpoints), got {names}")
+    for name, value in (("checkpoint_every", cfg.checkpoint_every), ("workers", cfg.workers)):
+        if value < 1:
+            raise ValueError(f"{name}: must be >= 1, got {value}")
+    if cfg.nthread < 0 or cfg.torch_threads < 0:
+        raise ValueError("nthread and torch_threads: must be >= 0 (0: the default)")
+    if cfg.num_envs % cfg.workers:
+        raise ValueError(f"num_envs: {cfg.num_envs} envs do not split over workers={cfg.workers}")
+    if not (math.isfinite(cfg.probe_seconds) and cfg.probe_seconds >= 0):
+        raise ValueError(f"probe_seconds: must be a finite number >= 0, got {cfg.probe_seconds}")
+    if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
+        raise ValueError(f"device: {cfg.device!r} is not 'auto', 'cpu' or 'cuda'")
+    for i in cfg.active_stages():
+        st = cfg.stages[i]
+        if isinstance(st.obstacle_classes, str):
+            raise ValueError(f"stages.{i}.obstacle_classes: expected a tuple of class names, got the string "
+                             f"{st.obstacle_classes!r}")
+        if st.max_env_steps < 1 or not st.max_minutes > 0:
+            raise ValueError(f"stages.{i}: max_env_steps and max_minutes must be > 0")
+        try:
+            cfg.stage_task(i)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"stages.{i} ({st.name}): {e}") from None
+    return cfg

@@ -4,10 +4,15 @@ Stage 1 trains among virtual obstacles (they exist only in the maps and the plan
 fine-tunes the stage-1 weights among rigid, denser and more varied ones. Each stage ends when
 its env-step or wall-clock budget runs out (or, if configured, when the policy has converged).
 
-Writes into ``--out``: ``metrics.csv`` (one row per iteration), TensorBoard events (``tb/``),
-checkpoints (``latest.pt`` every ``checkpoint_every`` iterations, ``<stage>.pt`` at each stage's
-end; written atomically), ``learning_curves.png`` and ``summary.json``. ``--resume DIR/latest.pt``
-continues a killed run exactly (same parameters as an uninterrupted run of the same seed).
+Writes into ``--out``: ``metrics.csv`` (one row per iteration), the ``--logger`` outputs (default
+``csv/`` and TensorBoard's ``tb/``; :mod:`semloco.rl.loggers`), checkpoints (``latest.pt`` every
+``checkpoint_every`` iterations, ``<stage>.pt`` at each stage's end; written atomically),
+``learning_curves.png`` and ``summary.json``. ``--resume DIR/latest.pt`` continues a killed run
+exactly (same parameters as an uninterrupted run of the same seed); Ctrl-C (SIGINT) or SIGTERM
+finishes the iteration in progress, saves ``latest.pt`` and exits (code 130 / 143).
+
+Every input is checked before the work starts (overrides, the stages' configs, ``--out``, the
+checkpoint); an input error is one line naming the flag or field, exit code 2.
 
 Examples::
 
@@ -15,30 +20,38 @@ Examples::
     python -m semloco.rl.train --preset cpu --out runs/cpu --set stages.0.max_minutes=10
     python -m semloco.rl.train --preset cpu --ablation blind --out runs/blind
     python -m semloco.rl.train --resume runs/cpu/latest.pt
+    python -m semloco.rl.train --resume runs/cpu/latest.pt --set stages.1.max_minutes=60
+    python -m semloco.rl.train --preset smoke --logger wandb --out runs/smoke_wandb
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import os
+import signal
 import sys
+import threading
 import time
+import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from semloco.rl.config import PRESETS, TrainConfig, apply_overrides, preset
+from semloco.cli import Parser, input_errors, one_line, readable_file, writable_dir, writable_file
+from semloco.rl.config import PRESETS, TrainConfig, apply_overrides, preset, resume_conflicts, validate
+from semloco.rl.loggers import CSV_FIRST, DEFAULT_LOGGERS, RunLog, parse_loggers  # noqa: F401 (CSV_FIRST re-exported)
 from semloco.rl.networks import Actor, Critic
 from semloco.rl.ppo import PPOTrainer, velocity_probe
 from semloco.versions import package_versions
 
 CHECKPOINT_FORMAT = 1
-CSV_FIRST = ("stage", "iteration", "env_steps", "time_s", "episode_return", "episode_length", "fall_rate",
-             "forward_velocity", "command_vx", "reward")
+CHECKPOINT_KEYS = ("format", "preset", "overrides", "ablation", "seed", "stage", "trainer")
+"""Keys every checkpoint holds (a slim copy too)."""
+RESUME_KEYS = ("stage_elapsed_s", "total_iterations", "steps_before_stage", "summary")
+"""Further keys a checkpoint needs to resume training."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -50,8 +63,12 @@ def resolve_device(name: str) -> torch.device:
 def build_config(preset_name: str, overrides: list[str], ablation: str | None, seed: int | None) -> TrainConfig:
     from dataclasses import replace
 
+    from semloco.rl.task import ABLATIONS
+
     cfg = preset(preset_name)
     if ablation is not None:
+        if ablation not in ABLATIONS:
+            raise ValueError(f"--ablation: {ablation!r} is not one of {', '.join(ABLATIONS)}")
         cfg = replace(cfg, ablation=ablation)
     if seed is not None:
         cfg = replace(cfg, seed=seed)
@@ -59,10 +76,15 @@ def build_config(preset_name: str, overrides: list[str], ablation: str | None, s
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
-    """``torch.save`` to a temp file, then rename: a reader never sees half a checkpoint."""
+    """``torch.save`` to a temp file, then rename: a reader never sees half a checkpoint, and a
+    failed write leaves no temp file behind."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -70,52 +92,148 @@ def load_checkpoint(path: str | Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-class MetricsLog:
-    """metrics.csv (fixed header from the first row) and TensorBoard."""
-
-    def __init__(self, out: Path, resume: bool):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.path = out / "metrics.csv"
-        self.header: list[str] | None = None
-        if resume and self.path.exists():
-            with open(self.path) as f:
-                self.header = next(csv.reader(f), None)
-        self.writer = SummaryWriter(str(out / "tb"))
-
-    def write(self, row: dict) -> None:
-        if self.header is None:
-            rest = sorted(k for k in row if k not in CSV_FIRST)
-            self.header = list(CSV_FIRST) + rest
-            with open(self.path, "w", newline="") as f:
-                csv.writer(f).writerow(self.header)
-        with open(self.path, "a", newline="") as f:
-            csv.writer(f).writerow([_fmt(row.get(k, "")) for k in self.header])
-        step = int(row["env_steps_total"]) if "env_steps_total" in row else int(row["env_steps"])
-        for k, v in row.items():
-            if isinstance(v, (int, float)) and math.isfinite(float(v)) and k not in ("iteration",):
-                self.writer.add_scalar(k, float(v), step)
-
-    def close(self):
-        self.writer.close()
+class CheckpointError(ValueError):
+    """A file given as a checkpoint is missing, unreadable, not ours, or of the wrong kind."""
 
 
-def _fmt(v):
-    return f"{v:.6g}" if isinstance(v, float) else v
+def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: bool = False) -> dict:
+    """:func:`load_checkpoint` with every way a file can fail to be a checkpoint said in one line
+    naming ``flag``: missing, a folder, not a torch file (text), truncated, a torch file that is not
+    a semloco checkpoint, another format version, or (``resume``) a slim copy."""
+    path = readable_file(path, flag)
+    name = str(path)
+    try:
+        ck = load_checkpoint(path)
+    except Exception as e:  # torch raises many types here: UnpicklingError, RuntimeError, EOFError, KeyError
+        if not zipfile.is_zipfile(path):
+            with open(path, "rb") as f:
+                head = f.read(512)
+            kind = "a text file" if head and all(b in b"\t\n\r" or 32 <= b < 127 for b in head) else "not a torch file"
+            raise CheckpointError(f"{flag}: {name!r} is not a semloco checkpoint ({kind})") from None
+        raise CheckpointError(f"{flag}: {name!r} could not be read, truncated or corrupt ({one_line(e)[:120]})") from None
+    if not isinstance(ck, dict) or "format" not in ck or "trainer" not in ck:
+        raise CheckpointError(f"{flag}: {name!r} is a torch file but not a semloco training checkpoint")
+    if ck["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{flag}: {name!r} has checkpoint format {ck['format']!r}; this semloco reads "
+                              f"format {CHECKPOINT_FORMAT}")
+    missing = [k for k in CHECKPOINT_KEYS if k not in ck]
+    if missing:
+        raise CheckpointError(f"{flag}: {name!r} is not a complete semloco checkpoint (no {', '.join(missing)})")
+    if resume:
+        if ck.get("slim"):
+            raise CheckpointError(f"{flag}: {name!r} is a slim (weights-only) copy and cannot resume training; "
+                                  f"resume from the run's latest.pt")
+        missing = [k for k in RESUME_KEYS if k not in ck]
+        if missing:
+            raise CheckpointError(f"{flag}: {name!r} cannot resume training (no {', '.join(missing)})")
+    return ck
+
+
+def checkpoint_config(ck: dict, flag: str = "--checkpoint") -> TrainConfig:
+    """The config a checkpoint was trained with, rebuilt from its preset and overrides."""
+    try:
+        return build_config(ck["preset"], list(ck["overrides"]), ck["ablation"], ck["seed"])
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{flag}: the checkpoint's recorded config no longer builds ({one_line(e)})") from None
+
+
+class Interrupted(Exception):
+    """Training stopped by SIGINT/SIGTERM after saving the last finished iteration."""
+
+    def __init__(self, signum: int, checkpoint: Path | None, iterations: int):
+        self.signum, self.checkpoint, self.iterations = signum, checkpoint, iterations
+        saved = f"iteration {iterations} saved to {checkpoint}" if checkpoint else "nothing new to save"
+        super().__init__(f"interrupted by {signal.Signals(signum).name}: {saved}")
+
+
+class _StopRequest:
+    """SIGINT/SIGTERM handlers that ask the training loop to stop after the current iteration; a
+    second signal stops at once (``KeyboardInterrupt``)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            self.__exit__()
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this iteration and saving latest.pt "
+              f"(again to stop at once)", file=sys.stderr, flush=True)
+
+    @contextmanager
+    def children_ignore_sigint(self):
+        """Collector processes started inside ignore SIGINT (a terminal's Ctrl-C reaches the whole
+        process group; the main process then stops them in order)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, handler)
+
+
+def check_run_folder(out: Path, flag: str = "--out") -> Path:
+    """``out`` ready for a new run: writable and not holding an earlier run's checkpoint or metrics."""
+    out = writable_dir(out, flag)
+    held = [n for n in ("latest.pt", "metrics.csv") if (out / n).exists()]
+    if held:
+        raise ValueError(f"{flag}: {str(out)!r} already holds a run ({', '.join(held)}); continue it with "
+                         f"--resume {out / 'latest.pt'} or choose another --out")
+    return out
 
 
 def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides: list[str] = (),
-          progress: bool = True, max_iterations: int | None = None) -> dict:
+          progress: bool = True, max_iterations: int | None = None,
+          loggers: tuple[str, ...] = DEFAULT_LOGGERS) -> dict:
     """Run (or continue) the stages of ``cfg``; returns the summary.
 
-    ``max_iterations`` stops after that many iterations in total (for tests of resume).
+    ``max_iterations`` stops after that many iterations in total (for tests of resume). SIGINT or
+    SIGTERM (in the main thread) saves ``latest.pt`` after the iteration in progress and raises
+    :class:`Interrupted`. ``loggers``: names of :data:`semloco.rl.loggers.LOGGERS`.
     """
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out)
+    validate(cfg)
+    if resume is None:
+        check_run_folder(out)
+    else:
+        writable_dir(out, "--out")
+    for stale in out.glob("*.pt.tmp"):  # left by a process killed while writing (SIGKILL)
+        stale.unlink()
+    with _StopRequest() as stop:
+        return _train(cfg, out, resume, list(overrides), progress, max_iterations, loggers, stop)
+
+
+def _train(cfg, out, resume, overrides, progress, max_iterations, loggers, stop: _StopRequest) -> dict:
     device = resolve_device(cfg.device)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
-    log = MetricsLog(out, resume is not None)
+    log = RunLog(out, tuple(loggers), keep_rows=None if resume is None else int(resume["total_iterations"]),
+                 state=None if resume is None else resume.get("loggers"))
+    try:
+        return _stages_loop(cfg, out, resume, overrides, progress, max_iterations, log, stop, device)
+    finally:
+        log.close()
+
+
+def _stages_loop(cfg, out, resume, overrides, progress, max_iterations, log, stop, device) -> dict:
     stages = cfg.active_stages()
     start_pos = 0 if resume is None else stages.index(resume["stage"])
     actor = critic = log_std = None
@@ -131,18 +249,24 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
         si = stages[pos]
         st = cfg.stages[si]
         task = cfg.stage_task(si)
-        trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic,
-                             log_std=log_std, workers=cfg.workers)
+        with stop.children_ignore_sigint():
+            trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic,
+                                 log_std=log_std, workers=cfg.workers)
+        save = lambda path: _checkpoint(path, cfg, overrides, si, trainer, elapsed, summary,  # noqa: E731
+                                        total_iters, steps_before, log)
         elapsed = 0.0
         if resume is not None and pos == start_pos:
             trainer.load_state_dict(resume["trainer"])
             elapsed = resume["stage_elapsed_s"]
         bar = tqdm(total=st.max_env_steps, initial=trainer.env_steps, unit="step", unit_scale=True,
                    desc=f"stage {st.name}", disable=not progress, dynamic_ncols=True)
+        first_iteration = trainer.iterations  # > 0 when resumed: nothing new to save before it moves
         good = 0
         last = {}
         interrupted = False
         while trainer.env_steps < st.max_env_steps and elapsed < 60 * st.max_minutes:
+            if stop.signum is not None:
+                break
             if max_iterations is not None and total_iters >= max_iterations:
                 interrupted = True
                 break
@@ -165,12 +289,17 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
                 if good >= 10:
                     break
             if trainer.iterations % cfg.checkpoint_every == 0:
-                _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+                save(out / "latest.pt")
         bar.close()
-        if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
-            _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+        if stop.signum is not None:  # SIGINT/SIGTERM: keep the last finished iteration
+            path = out / "latest.pt" if trainer.iterations > first_iteration else None
+            if path is not None:
+                save(path)
             trainer.close()
-            log.close()
+            raise Interrupted(stop.signum, path, total_iters)
+        if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
+            save(out / "latest.pt")
+            trainer.close()
             return summary
         probe = (velocity_probe(trainer.policy, task, num_envs=min(64, cfg.num_envs), seconds=cfg.probe_seconds)
                  if cfg.probe_seconds > 0 else {})
@@ -181,14 +310,13 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
             "fall_rate": last.get("fall_rate"), "episode_return": last.get("episode_return"),
             "steps_per_s": last.get("steps_per_s"),
         }
-        _checkpoint(out / f"{st.name}.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
-        _checkpoint(out / "latest.pt", cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before)
+        save(out / f"{st.name}.pt")
+        save(out / "latest.pt")
         actor, critic = trainer.actor_net, trainer.critic_net
         log_std = trainer.log_std_param.detach().clone()
         steps_before += trainer.env_steps
         trainer.close()
         resume = None
-    log.close()
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     try:
         from semloco.rl.curves import plot_learning_curves
@@ -199,19 +327,19 @@ def train(cfg: TrainConfig, out: Path, *, resume: dict | None = None, overrides:
     return summary
 
 
-def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_iters, steps_before):
+def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_iters, steps_before, log):
     save_checkpoint(path, {
         "format": CHECKPOINT_FORMAT, "preset": cfg.preset, "overrides": list(overrides),
         "ablation": cfg.ablation, "seed": cfg.seed, "stage": stage, "stage_elapsed_s": elapsed,
         "total_iterations": total_iters, "steps_before_stage": steps_before,
-        "summary": json.loads(json.dumps(summary)), "trainer": trainer.state_dict(),
+        "summary": json.loads(json.dumps(summary)), "trainer": trainer.state_dict(), "loggers": log.state(),
     })
 
 
 def slim_checkpoint(source: str | Path, target: str | Path) -> Path:
     """Copy a checkpoint keeping only what evaluation and export read (config, stage, networks and
     the policy's std): a few hundred kB instead of the full training state. It cannot resume."""
-    ck = load_checkpoint(source)
+    ck = read_checkpoint(source, "--slim")
     keep = ("actor", "critic", "policy", "iterations", "env_steps")
     ck["trainer"] = {k: ck["trainer"][k] for k in keep}
     ck["slim"] = True
@@ -233,39 +361,86 @@ def print_summary(summary: dict) -> None:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=PRESETS, default="smoke")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<preset>)")
+    p = Parser(prog="python -m semloco.rl.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=PRESETS, default=None, help="smoke (default), cpu or paper")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default runs/<preset>; with --resume, the checkpoint's folder)")
     p.add_argument("--ablation", default=None, help="blind, no-virtual-stage, strict-clearance or no-semantic")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field, e.g. ppo.learning_rate=3e-4 or stages.0.max_minutes=5")
-    p.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint (its config is reused)")
+                   help="override a config field, e.g. ppo.learning_rate=3e-4 or stages.0.max_minutes=5 "
+                        "(values parse strictly for the field's type; tuples as Python literals)")
+    p.add_argument("--resume", type=Path, default=None,
+                   help="continue from a checkpoint with its own config; --set may change budgets, "
+                        "threads and stages not yet started, anything else is refused")
     p.add_argument("--workers", type=int, default=None, help="collector processes (splits --set num_envs)")
+    p.add_argument("--logger", default=",".join(DEFAULT_LOGGERS), metavar="NAMES",
+                   help="comma-separated: csv, tensorboard, wandb, mlflow, or none (default csv,tensorboard); "
+                        "metrics.csv is always written")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--slim", nargs=2, metavar=("CHECKPOINT", "OUT"), default=None,
+    p.add_argument("--slim", nargs=2, type=Path, metavar=("CHECKPOINT", "OUT"), default=None,
                    help="write a weights-only copy of a checkpoint (for evaluation/export) and exit")
     a = p.parse_args(argv)
+    with input_errors(p):
+        if a.slim:
+            read_checkpoint(a.slim[0], "--slim")
+            writable_file(a.slim[1], "--slim OUT", (".pt",))
+        else:
+            run = _prepare_run(a)
     if a.slim:
         print(slim_checkpoint(*a.slim))
-        return
-    resume = None
-    if a.resume is not None:
-        resume = load_checkpoint(a.resume)
-        if resume.get("format") != CHECKPOINT_FORMAT:
-            raise SystemExit(f"{a.resume}: not a semloco training checkpoint")
-        if resume.get("slim"):
-            raise SystemExit(f"{a.resume}: a slim (weights-only) checkpoint cannot resume training")
-        cfg = build_config(resume["preset"], resume["overrides"], resume["ablation"], resume["seed"])
-        out = a.out or a.resume.parent
-        overrides = resume["overrides"]
-    else:
-        overrides = a.overrides + ([f"workers={a.workers}"] if a.workers else [])
-        cfg = build_config(a.preset, overrides, a.ablation, a.seed)
-        out = a.out or Path("runs") / a.preset
-    summary = train(cfg, out, resume=resume, overrides=overrides, progress=not a.no_progress)
+        return None
+    cfg, out, resume, overrides, loggers = run
+    try:
+        summary = train(cfg, out, resume=resume, overrides=overrides, progress=not a.no_progress, loggers=loggers)
+    except Interrupted as e:
+        hint = f"; continue with --resume {e.checkpoint}" if e.checkpoint else ""
+        print(f"{e}{hint}", file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
     print_summary(summary)
-    print(f"outputs in {out}/ (metrics.csv, tb/, *.pt, learning_curves.png, summary.json)")
+    print(f"outputs in {out}/ (metrics.csv, {', '.join(f'{n}/' for n in _logger_dirs(loggers))}*.pt, "
+          f"learning_curves.png, summary.json)")
+    return summary
+
+
+def _logger_dirs(loggers):
+    return [{"csv": "csv", "tensorboard": "tb", "wandb": "wandb", "mlflow": "mlruns"}[n] for n in loggers]
+
+
+def _prepare_run(a):
+    """Everything ``main`` needs, checked before any work: ``(cfg, out, resume, overrides, loggers)``."""
+    loggers = parse_loggers(a.logger)
+    if a.workers is not None and a.workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {a.workers}")
+    new = list(a.overrides) + ([f"workers={a.workers}"] if a.workers is not None else [])
+    if a.resume is None:
+        cfg = validate(build_config(a.preset or "smoke", new, a.ablation, a.seed))
+        out = check_run_folder(a.out or Path("runs") / cfg.preset)
+        return cfg, out, None, new, loggers
+    resume = read_checkpoint(a.resume, "--resume", resume=True)
+    before = checkpoint_config(resume, "--resume")
+    refused = [f"{flag} {value} (the checkpoint has {have!r})"
+               for flag, value, have in (("--preset", a.preset, resume["preset"]),
+                                         ("--ablation", a.ablation, resume["ablation"]),
+                                         ("--seed", a.seed, resume["seed"]))
+               if value is not None and value != have]
+    if refused:
+        raise ValueError(f"--resume: a resumed run keeps its checkpoint's settings; refused: {'; '.join(refused)}")
+    try:
+        after = build_config(resume["preset"], list(resume["overrides"]) + new, resume["ablation"], resume["seed"])
+    except ValueError as e:
+        raise ValueError(f"--set: {one_line(e)}") from None
+    conflicts = resume_conflicts(before, after, int(resume["stage"]))
+    if conflicts:
+        raise ValueError(f"--resume: these fields would change what the checkpoint holds and cannot apply to "
+                         f"it: {', '.join(conflicts)} (only budgets, stopping rules, threads, checkpoint_every, "
+                         f"probe_seconds and stages not started yet may change); start a new run instead")
+    validate(after)
+    out = writable_dir(a.out or a.resume.parent, "--out")
+    source = a.resume.parent / "metrics.csv"
+    if out.resolve() != a.resume.parent.resolve() and source.exists() and not (out / "metrics.csv").exists():
+        (out / "metrics.csv").write_bytes(source.read_bytes())  # the new folder continues the run's table
+    return after, out, resume, list(resume["overrides"]) + new, loggers
 
 
 if __name__ == "__main__":
