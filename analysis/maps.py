@@ -29,6 +29,7 @@ import torch  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
 from semloco import keys  # noqa: E402
+from semloco.cli import Parser, check_float, check_int, input_errors, writable_dir  # noqa: E402
 from semloco.envs.catalogue import CATALOGUE, SEMANTIC_CLASSES, semantic_class_costs  # noqa: E402
 from semloco.geometry import MAP_X_RANGE, MAP_Y_RANGE, heading_to_world, world_to_heading  # noqa: E402
 from semloco.perception import (  # noqa: E402
@@ -146,8 +147,8 @@ def draw(sim, path: str, args) -> None:
     plt.close(fig)
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None):
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=str, default="out/maps", help="output directory")
     p.add_argument("--density", type=float, default=15.0, help="obstacles per m²")
@@ -159,8 +160,18 @@ def main():
     p.add_argument("--offset", type=float, default=0.005, help="elevation offset per frame (m)")
     p.add_argument("--edge-dropout", type=float, default=0.3, help="probability of losing an edge cell")
     p.add_argument("--speed", type=float, default=0.4, help="forward speed while fusing (m/s)")
-    args = p.parse_args()
-    os.makedirs(args.out, exist_ok=True)
+    args = p.parse_args(argv)
+    with input_errors(p):
+        check_float("--density", args.density, minimum=0.0)
+        check_float("--radius", args.radius, positive=True)
+        check_int("--scenes", args.scenes, 1)
+        check_int("--frames", args.frames, 1)
+        check_float("--accuracy", args.accuracy, 0.0, 1.0)
+        check_float("--noise", args.noise, minimum=0.0)
+        check_float("--offset", args.offset, minimum=0.0)
+        check_float("--edge-dropout", args.edge_dropout, 0.0, 1.0)
+        check_float("--speed", args.speed)
+        writable_dir(args.out, "--out")
 
     sim = simulate(args)
     rows, thresholds = stand_out_table(sim)

@@ -25,7 +25,6 @@ is below F.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -39,6 +38,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys, robot  # noqa: E402
+from semloco.cli import Parser, check_densities, check_float, check_int, input_errors, writable_dir  # noqa: E402
 from semloco.geometry import quat_rotate_inverse, quat_to_rpy, world_to_heading  # noqa: E402
 from semloco.kinematics import Go2Kinematics  # noqa: E402
 from semloco.perception import random_obstacles  # noqa: E402
@@ -326,7 +326,7 @@ def region_figure(kin: Go2Kinematics, path: Path, base_height: float, heights: t
 
 # ---------------------------------------------------------------------------- main
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--densities", type=float, nargs="+", default=[10, 15, 20, 25])
     parser.add_argument("--states", type=int, default=2000, help="sampled states per density")
     parser.add_argument("--grid-states", type=int, default=240,
@@ -342,8 +342,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/figures"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.states < 1:
-        parser.error("--states must be >= 1")
+    with input_errors(parser):  # everything, the output folder included, before the work
+        check_densities("--densities", args.densities)
+        check_int("--states", args.states, 1)
+        check_int("--grid-states", args.grid_states, 1)
+        check_int("--rollout-envs", args.rollout_envs, 0)
+        check_float("--rollout-seconds", args.rollout_seconds, positive=True)
+        if args.base_height is not None:
+            check_float("--base-height", args.base_height, positive=True)
+        check_float("--grid-threshold", args.grid_threshold, 0.0, 1.0)
+        check_int("--worst", args.worst, 0)
+        if args.fail_below is not None:
+            check_float("--fail-below", args.fail_below, 0.0, 1.0)
+        writable_dir(args.out, "--out")
     torch.manual_seed(args.seed)
     start = time.time()
     kin = Go2Kinematics()

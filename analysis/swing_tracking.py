@@ -17,7 +17,6 @@ obstacles, 0.4 m/s).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -29,8 +28,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys, robot  # noqa: E402
+from semloco.cli import Parser, check_float, check_int, input_errors, read_log, writable_dir  # noqa: E402
 from semloco.planning import split_behaviour, swing_height_reference, swing_height_reference_strict  # noqa: E402
-from semloco.trajlog import Trajectory, load_trajectory  # noqa: E402
+from semloco.trajlog import Trajectory  # noqa: E402
 
 DELTA_Z = 0.02
 """δz of the clearance reference (m), the paper's."""
@@ -116,7 +116,7 @@ def figure(series: dict[str, torch.Tensor], path: Path, title: str) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--log", type=Path, default=None, help="trajectory log (.npz); none: generate one")
     parser.add_argument("--env", type=int, default=0)
     parser.add_argument("--start", type=float, default=1.0, help="first plotted time (s)")
@@ -124,9 +124,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/figures"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.log is not None:
-        log = load_trajectory(args.log)
-    else:
+    with input_errors(parser):
+        check_int("--env", args.env, 0)
+        check_float("--start", args.start, minimum=0.0)
+        check_float("--cycles", args.cycles, positive=True)
+        writable_dir(args.out, "--out")
+        log = read_log(args.log) if args.log is not None else None
+        if log is not None and args.env >= log.num_envs:
+            raise ValueError(f"--env: must lie in [0, {log.num_envs}) for this log, got {args.env}")
+    if log is None:
         from semloco.scripted import ScriptedWalkConfig, record_scripted_walk
 
         seconds = args.start + args.cycles / ScriptedWalkConfig().frequency + 0.5

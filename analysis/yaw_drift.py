@@ -30,7 +30,6 @@ the control, whose drift the footholds cannot explain). Writes ``yaw_drift.png``
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -44,11 +43,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys  # noqa: E402
+from semloco.cli import Parser, check_float, check_int, input_errors, read_log, writable_dir  # noqa: E402
 from semloco.geometry import quat_to_rpy, world_to_heading, wrap_angle  # noqa: E402
 from semloco.kinematics import Go2Kinematics  # noqa: E402
 from semloco.planning import nominal_footholds, raibert_footholds, split_behaviour  # noqa: E402
 from semloco.robot import LEG_SIGN_X, LEG_SIGN_Y  # noqa: E402
-from semloco.trajlog import Trajectory, load_trajectory  # noqa: E402
+from semloco.trajlog import Trajectory  # noqa: E402
 
 FIGURE_FEATURE = "lateral"
 """The implied-yaw pattern on the figure's x axes (``stride``, ``lateral`` or ``total``)."""
@@ -249,7 +249,7 @@ def figure(results: list[dict], path: Path, dt: float) -> None:
 
 # ---------------------------------------------------------------------------- main
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--log", type=Path, action="append", default=[],
                         help="trajectory log(s) (.npz); none: generate them")
     parser.add_argument("--generate", action="store_true",
@@ -262,9 +262,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/figures"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    with input_errors(parser):
+        check_int("--envs", args.envs, 1)
+        check_float("--seconds", args.seconds, positive=True)
+        check_float("--density", args.density, minimum=0.0)
+        check_float("--window", args.window, positive=True)
+        writable_dir(args.out, "--out")
+        if args.save_logs is not None:
+            writable_dir(args.save_logs, "--save-logs")
+        logs = [read_log(p) for p in args.log]
     start = time.time()
     kin = Go2Kinematics()
-    logs = [load_trajectory(p) for p in args.log]
     if args.generate or not logs:
         from semloco.scripted import record_scripted_walk
 

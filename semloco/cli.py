@@ -21,6 +21,7 @@ import argparse
 import math
 import os
 import tempfile
+import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -90,6 +91,26 @@ def readable_file(path: str | Path, flag: str) -> Path:
     if not path.is_file():
         raise ValueError(f"{flag}: {str(path)!r} is not a file")
     return path
+
+
+def read_log(path: str | Path, flag: str = "--log"):
+    """:func:`semloco.trajlog.load_trajectory` with a one-line error naming ``flag``."""
+    from semloco.trajlog import load_trajectory
+
+    path = readable_file(path, flag)
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{flag}: {str(path)!r} is not a semloco trajectory log (not an .npz file)")
+    try:
+        return load_trajectory(path)
+    except Exception as e:  # numpy raises ValueError, OSError, BadZipFile, UnpicklingError here
+        raise ValueError(f"{flag}: {str(path)!r} is not a semloco trajectory log ({one_line(e)[:120]})") from None
+
+
+def check_densities(flag: str, values) -> list[float]:
+    """Obstacle densities: finite, >= 0, at least one."""
+    if not values:
+        raise ValueError(f"{flag}: give at least one density")
+    return [check_float(flag, v, minimum=0) for v in values]
 
 
 def check_int(flag: str, value, minimum: int | None = None, maximum: int | None = None) -> int:

@@ -225,8 +225,9 @@ def test_swing_tracking_script_on_a_log(walk_log, tmp_path):
     for leg in robot.LEGS:
         assert stats["legs"][leg]["swing_samples"] > 0
         assert 0.01 < stats["legs"][leg]["mean_apex_m"] < 0.2  # the feet do lift
-    with pytest.raises(ValueError, match="env must lie"):
+    with pytest.raises(SystemExit) as exit_:
         swing_tracking.main(["--log", str(walk_log), "--env", "9", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
 
 
 # ---------------------------------------------------------------------------- reachability

@@ -55,6 +55,7 @@ def raibert_footholds(nominal_xy: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"command must have shape [..., 3], got {tuple(command.shape)}")
     frequency = torch.as_tensor(frequency, dtype=nominal_xy.dtype, device=nominal_xy.device)
     duty = torch.as_tensor(duty, dtype=nominal_xy.dtype, device=nominal_xy.device)
+    _check_finite(nominal_xy=nominal_xy, command=command, frequency=frequency, duty=duty)
     if bool((frequency <= 0).any()):
         raise ValueError("frequency must be > 0")
     if bool(((duty <= 0) | (duty >= 1)).any()):
@@ -86,6 +87,7 @@ def predict_base_pose(base_pose: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"base_pose and command must have shape [..., 3], got "
                          f"{tuple(base_pose.shape)} and {tuple(command.shape)}")
     tau = torch.as_tensor(duration, dtype=base_pose.dtype, device=base_pose.device)
+    _check_finite(base_pose=base_pose, command=command, duration=tau)
     vx, vy, wz = command.unbind(-1)
     theta = wz * tau
     along = tau * torch.sinc(theta / torch.pi)                         # ∫ cos(ω t) dt
@@ -112,6 +114,7 @@ def box_collisions(points_xy: torch.Tensor, boxes: torch.Tensor, box_valid: torc
     _check_boxes(boxes, box_valid)
     if points_xy.shape[-1:] != (2,):
         raise ValueError(f"points_xy must have shape [..., P, 2], got {tuple(points_xy.shape)}")
+    _check_finite(points_xy=points_xy, foot_radius=torch.as_tensor(float(foot_radius)))
     x = points_xy[..., :, None, 0]
     y = points_xy[..., :, None, 1]
     b = boxes[..., None, :, :]
@@ -137,8 +140,9 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     if points_xy.shape[-1:] != (2,) or points_xy.shape[:-2] != grid_map.shape[:-2]:
         raise ValueError(f"points_xy must have shape [..., P, 2] with the batch of grid_map "
                          f"{tuple(grid_map.shape[:-2])}, got {tuple(points_xy.shape)}")
-    if not foot_radius >= 0:
-        raise ValueError(f"foot_radius must be >= 0, got {foot_radius}")
+    if not (math.isfinite(foot_radius) and foot_radius >= 0):
+        raise ValueError(f"foot_radius must be a finite value >= 0, got {foot_radius}")
+    _check_finite(points_xy=points_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)))
     batch = grid_map.shape[:-2]
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
@@ -347,6 +351,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                          f"batch shape {tuple(batch)}")
     if method not in ("auto", "culled", "dense"):
         raise ValueError(f"method must be 'auto', 'culled' or 'dense', got {method!r}")
+    _check_finite(raibert_xy=raibert_xy, base_pose=base_pose)
     dtype, device = raibert_xy.dtype, raibert_xy.device
     pose = _per_leg_pose("base_pose", base_pose.to(dtype), batch)
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
@@ -483,6 +488,8 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
     if grid_map.shape != (*batch, *MAP_SHAPE):
         raise ValueError(f"grid_map must have shape {(*batch, *MAP_SHAPE)} to match raibert_xy, "
                          f"got {tuple(grid_map.shape)}")
+    _check_finite(raibert_xy=raibert_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)),
+                  **({} if frame_pose is None else {"frame_pose": frame_pose}))
     dtype, device = raibert_xy.dtype, raibert_xy.device
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
     if frame_pose is None:
@@ -524,3 +531,20 @@ def _check_boxes(boxes: torch.Tensor, box_valid: torch.Tensor) -> None:
                          f"got {tuple(box_valid.shape)}")
     if box_valid.dtype != torch.bool:
         raise ValueError(f"box_valid must be a bool tensor, got {box_valid.dtype}")
+    # Only valid slots must hold finite boxes; unused slots may carry anything (as in sample_maps).
+    bad = box_valid & ~torch.isfinite(boxes).all(-1)
+    if bool(bad.any()):
+        index = tuple(bad.nonzero()[0].tolist())
+        raise ValueError(f"boxes holds NaN or inf values in a valid slot (index {index}: "
+                         f"{boxes[index].tolist()})")
+
+
+def _check_finite(**tensors: torch.Tensor) -> None:
+    """``ValueError`` naming the first argument holding NaN or inf (a NaN pose or target would
+    otherwise compare as collision-free and be called safe)."""
+    for name, t in tensors.items():
+        t = torch.as_tensor(t)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            where = (~torch.isfinite(t)).nonzero()
+            first = tuple(where[0].tolist()) if where.numel() else ()
+            raise ValueError(f"{name} holds NaN or inf values (first at index {first})")

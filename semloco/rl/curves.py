@@ -2,15 +2,25 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 from pathlib import Path
 
+from semloco.cli import Parser, input_errors, readable_file, writable_file
+
+
+REQUIRED = ("stage", "env_steps")
+"""Columns a ``metrics.csv`` needs to be drawn (every version of the file has them)."""
+
 
 def read_metrics(path: str | Path) -> dict[str, list]:
-    """Columns of ``metrics.csv`` (numbers where they parse, ``nan`` where empty)."""
-    with open(path) as f:
+    """Columns of ``metrics.csv`` (numbers where they parse, ``nan`` where empty).
+
+    Raises ``ValueError`` when the file is not a training run's ``metrics.csv``."""
+    with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
+    if not rows or not set(REQUIRED) <= set(rows[0]):
+        raise ValueError(f"{str(path)!r} is not a training run's metrics.csv "
+                         f"({'no rows' if not rows else 'no ' + ', '.join(sorted(set(REQUIRED) - set(rows[0])))})")
     cols: dict[str, list] = {k: [] for k in (rows[0].keys() if rows else [])}
     for r in rows:
         for k, v in r.items():
@@ -79,14 +89,25 @@ def plot_learning_curves(csv_path: str | Path, png_path: str | Path, title: str 
     return png_path
 
 
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg")
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__)
+    p = Parser(prog="python -m semloco.rl.curves", description=__doc__)
     p.add_argument("run", type=Path, help="a run folder (with metrics.csv) or the CSV itself")
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="image file (.png, .pdf, .svg, .jpg)")
     p.add_argument("--title", default=None)
     a = p.parse_args(argv)
-    csv_path = a.run / "metrics.csv" if a.run.is_dir() else a.run
-    out = a.out or csv_path.with_name("learning_curves.png")
+    with input_errors(p):
+        csv_path = a.run / "metrics.csv" if a.run.is_dir() else a.run
+        readable_file(csv_path, "run")
+        try:
+            read_metrics(csv_path)
+        except (UnicodeDecodeError, csv.Error):
+            raise ValueError(f"run: {str(csv_path)!r} is not a readable metrics.csv (not CSV text)") from None
+        except ValueError as e:
+            raise ValueError(f"run: {e}") from None
+        out = writable_file(a.out or csv_path.with_name("learning_curves.png"), "--out", IMAGE_SUFFIXES)
     print(plot_learning_curves(csv_path, out, a.title))
 
 

@@ -39,6 +39,7 @@ from torch import nn
 
 from semloco import robot
 from semloco.benchmark.policies import load_actor
+from semloco.cli import Parser, input_errors, writable_dir
 from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 from semloco.planning.gait import BEHAVIOUR_FIELDS
 from semloco.rl import observation as ob
@@ -142,10 +143,12 @@ def deployment_metadata(task, checkpoint: dict, source: str) -> dict:
 
 
 def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
-    """Write ``policy.pt``, ``policy.onnx`` and ``policy.json`` for ``checkpoint`` into ``out``."""
-    actor, task, ck = load_actor(checkpoint)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write ``policy.pt``, ``policy.onnx`` and ``policy.json`` for ``checkpoint`` into ``out``.
+
+    Raises ``ValueError`` naming ``--checkpoint`` or ``--out`` before writing anything when the
+    checkpoint is not one of ours or ``out`` cannot be written."""
+    actor, task, ck = load_actor(checkpoint, "--checkpoint")
+    out = writable_dir(out, "--out")
     model = DeployablePolicy(actor)
     paths = {"torchscript": out / "policy.pt", "onnx": out / "policy.onnx", "json": out / "policy.json"}
     batch_axis = {name: {0: "batch"} for name in INPUT_NAMES + OUTPUT_NAMES}
@@ -162,14 +165,15 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
 
 
 def main(argv=None) -> dict[str, Path]:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="python -m semloco.rl.export", description=__doc__,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint (*.pt)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     a = p.parse_args(argv)
-    try:
-        paths = export_policy(a.checkpoint, a.out)
-    except ValueError as e:
-        p.error(str(e))
+    with input_errors(p):
+        load_actor(a.checkpoint, "--checkpoint")
+        writable_dir(a.out, "--out")
+    paths = export_policy(a.checkpoint, a.out)
     for kind, path in paths.items():
         print(f"{kind:>11}: {path}")
     return paths
