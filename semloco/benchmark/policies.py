@@ -120,8 +120,8 @@ def load_policy(spec: str) -> EvalPolicy:
     if not sep:
         name, path = _checkpoint_name(Path(spec)), spec
     if not Path(path).is_file():
-        raise ValueError(f"policy: {spec!r} is neither a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
-                         f"nor an existing checkpoint file")
+        raise ValueError(f"--policy: {spec!r} is neither a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
+                         f"nor an existing checkpoint file ({path!r} does not exist)")
     actor, task, _ = load_actor(path, "--policy")
     return EvalPolicy(name, ActorPolicy(actor), task, str(path))
 

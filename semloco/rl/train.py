@@ -105,12 +105,13 @@ def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: boo
     try:
         ck = load_checkpoint(path)
     except Exception as e:  # torch raises many types here: UnpicklingError, RuntimeError, EOFError, KeyError
-        if not zipfile.is_zipfile(path):
-            with open(path, "rb") as f:
-                head = f.read(512)
-            kind = "a text file" if head and all(b in b"\t\n\r" or 32 <= b < 127 for b in head) else "not a torch file"
-            raise CheckpointError(f"{flag}: {name!r} is not a semloco checkpoint ({kind})") from None
-        raise CheckpointError(f"{flag}: {name!r} could not be read, truncated or corrupt ({one_line(e)[:120]})") from None
+        with open(path, "rb") as f:
+            head = f.read(512)
+        if head.startswith(b"PK\x03\x04") or zipfile.is_zipfile(path):  # a torch zip archive, cut short
+            raise CheckpointError(f"{flag}: {name!r} could not be read: truncated or corrupt "
+                                  f"({one_line(e)[:100]})") from None
+        kind = "a text file" if head and all(b in b"\t\n\r" or 32 <= b < 127 for b in head) else "not a torch file"
+        raise CheckpointError(f"{flag}: {name!r} is not a semloco checkpoint ({kind})") from None
     if not isinstance(ck, dict) or "format" not in ck or "trainer" not in ck:
         raise CheckpointError(f"{flag}: {name!r} is a torch file but not a semloco training checkpoint")
     if ck["format"] != CHECKPOINT_FORMAT:
