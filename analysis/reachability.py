@@ -353,7 +353,7 @@ def main(argv=None) -> int:
         check_float("--grid-threshold", args.grid_threshold, 0.0, 1.0)
         check_int("--worst", args.worst, 0)
         if args.fail_below is not None:
-            check_float("--fail-below", args.fail_below, 0.0, 1.0)
+            check_float("--fail-below", args.fail_below, minimum=0.0)
         writable_dir(args.out, "--out")
     torch.manual_seed(args.seed)
     start = time.time()
