@@ -403,3 +403,53 @@ def test_results_are_written_after_each_cell_and_merge_refuses_unfinished_folder
     assert list(json.loads((out / "results.json").read_text())["stand"]) == ["10"]
     assert [p.name for p in (out / "cells").iterdir()] == ["stand_rho10.json"]
     _fails(bench_cli.main, ["--merge", str(out), str(out), "--out", str(tmp_path / "m")], capsys, "unfinished", "25")
+
+
+# ------------------------------------------------------------------------------ optional loggers
+def test_wandb_and_mlflow_get_the_same_metrics_offline_and_a_resume_continues_them(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    mlflow = pytest.importorskip("mlflow")
+    pytest.importorskip("sqlalchemy")
+    from semloco.rl.loggers import RunLog
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    rows = [{"stage": "virtual", "iteration": i, "env_steps": 32 * i, "env_steps_total": 32 * i, "reward": 0.1 * i,
+             "reward/primary": 0.2 * i, "fall_rate": math.nan} for i in (1, 2, 3)]
+    log = RunLog(tmp_path, ("wandb", "mlflow"))
+    for row in rows:
+        log.write(row)
+    state = log.state()
+    log.close()
+    resumed = RunLog(tmp_path, ("wandb", "mlflow"), keep_rows=2, state=state)   # checkpoint after row 2
+    assert resumed.state() == state                                             # the same W&B run
+    resumed.write(rows[2])
+    resumed.close()
+    assert _rows(tmp_path / "metrics.csv") == [("virtual", 1), ("virtual", 2), ("virtual", 3)]
+    assert len(list((tmp_path / "wandb").glob("offline-run-*"))) == 2
+    client = mlflow.tracking.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name(tmp_path.resolve().name)           # named after the run folder
+    history = sorted((m.step, m.value) for run in client.search_runs([experiment.experiment_id])
+                     for m in client.get_metric_history(run.info.run_id, "reward/primary"))
+    assert [step for step, _ in history] == [32, 64, 96, 96]                    # the old run, then the resumed one
+    assert [value for _, value in history] == pytest.approx([0.2, 0.4, 0.6, 0.6])
+
+
+def test_the_readmes_training_commands_still_parse(tmp_path, monkeypatch):
+    import shlex
+
+    text = (ROOT / "README.md").read_text().replace("\\\n", " ")
+    commands = [line.strip() for line in text.splitlines() if line.strip().startswith("python -m semloco.rl.train ")]
+    commands = [c.split("#")[0] for c in commands if "--resume" not in c]
+    assert len(commands) >= 3 and any("command_ranges" in c for c in commands)
+    started = []
+    monkeypatch.setattr(train_mod, "train", lambda cfg, out, **kw: started.append(cfg) or {"stages": {}})
+    monkeypatch.setattr(train_mod, "print_summary", lambda summary: None)
+    for i, command in enumerate(commands):
+        argv = shlex.split(command)[3:]
+        if "--out" in argv:
+            argv[argv.index("--out") + 1] = str(tmp_path / f"run{i}")
+        train_mod.main(argv)
+    assert len(started) == len(commands)
+    assert any(cfg.stages[1].command_ranges == ((-0.2, 0.8), (-0.2, 0.2), (-0.5, 0.5)) for cfg in started)

@@ -2,25 +2,28 @@
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 from tqdm import tqdm
 
 from semloco import keys
+from semloco.cli import Parser, check_int, input_errors
 from semloco.envs import EnvConfig, Go2Env
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__)
+    p = Parser(prog="python -m semloco.envs", description=__doc__)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--mode", default="rigid", choices=["none", "virtual", "rigid"])
     p.add_argument("--density", type=float, default=15.0)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    env = Go2Env(EnvConfig(num_envs=a.num_envs, obstacle_mode=a.mode, density=a.density, seed=a.seed))
+    with input_errors(p):
+        check_int("--steps", a.steps, 1)
+        config = EnvConfig(num_envs=a.num_envs, obstacle_mode=a.mode, density=a.density, seed=a.seed)
+    env = Go2Env(config)
     td = env.reset()
     t0 = time.perf_counter()
     falls = 0

@@ -11,7 +11,8 @@ iteration. Every row's finite numbers also go, at step ``env_steps_total``, to e
   ``DIR/wandb/``; offline with ``WANDB_MODE=offline`` (``wandb sync`` uploads later), project
   ``WANDB_PROJECT`` (default ``semloco``); a resumed run logs to the same W&B run;
 * ``mlflow``: :class:`torchrl.record.loggers.MLFlowLogger` (``pip install 'semloco[mlflow]'``),
-  tracking URI ``MLFLOW_TRACKING_URI`` or the local folder ``DIR/mlruns``.
+  tracking URI ``MLFLOW_TRACKING_URI`` or the local database ``DIR/mlflow.db`` (no server needed;
+  ``mlflow ui --backend-store-uri sqlite:///DIR/mlflow.db``).
 """
 
 from __future__ import annotations
@@ -126,8 +127,12 @@ class RunLog:
         return {"wandb": {"id": wandb.experiment.id}} if wandb is not None else {}
 
     def close(self) -> None:
-        for backend in self.backends.values():
+        for name, backend in self.backends.items():
             backend.close()
+            if name == "mlflow":  # TorchRL's close leaves MLflow's active run open
+                import mlflow
+
+                mlflow.end_run()
         self.backends = {}
 
 
@@ -149,8 +154,9 @@ def _make_logger(name: str, out: Path, purge_step: int | None, state: dict):
     if name == "mlflow":
         from torchrl.record.loggers import MLFlowLogger
 
-        uri = os.environ.get("MLFLOW_TRACKING_URI") or (out / "mlruns").resolve().as_uri()
-        return MLFlowLogger(out.resolve().name, tracking_uri=uri)
+        uri = os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(out / 'mlflow.db').resolve()}"
+        return MLFlowLogger(out.resolve().name, tracking_uri=uri,
+                            artifact_location=(out / "mlartifacts").resolve().as_uri())
     raise ValueError(f"--logger: {name!r} is not one of {', '.join(LOGGERS)}")
 
 
