@@ -141,10 +141,15 @@ def checkpoint_config(ck: dict, flag: str = "--checkpoint") -> TrainConfig:
 class Interrupted(Exception):
     """Training stopped by SIGINT/SIGTERM after saving the last finished iteration."""
 
-    def __init__(self, signum: int, checkpoint: Path | None, iterations: int):
+    def __init__(self, signum: int, checkpoint: Path | None, iterations: int, saved: bool = True):
         self.signum, self.checkpoint, self.iterations = signum, checkpoint, iterations
-        saved = f"iteration {iterations} saved to {checkpoint}" if checkpoint else "nothing new to save"
-        super().__init__(f"interrupted by {signal.Signals(signum).name}: {saved}")
+        if checkpoint is None:
+            what = "before the first iteration, nothing to save"
+        elif saved:
+            what = f"iteration {iterations} saved to {checkpoint}"
+        else:
+            what = f"{checkpoint} already holds iteration {iterations}"
+        super().__init__(f"interrupted by {signal.Signals(signum).name}: {what}")
 
 
 class _StopRequest:
@@ -293,11 +298,11 @@ def _stages_loop(cfg, out, resume, overrides, progress, max_iterations, log, sto
                 save(out / "latest.pt")
         bar.close()
         if stop.signum is not None:  # SIGINT/SIGTERM: keep the last finished iteration
-            path = out / "latest.pt" if trainer.iterations > first_iteration else None
-            if path is not None:
+            path, new = out / "latest.pt", trainer.iterations > first_iteration
+            if new:
                 save(path)
             trainer.close()
-            raise Interrupted(stop.signum, path, total_iters)
+            raise Interrupted(stop.signum, path if path.exists() else None, total_iters, saved=new)
         if interrupted:  # stopped mid-stage (tests of resume): leave a checkpoint to continue from
             save(out / "latest.pt")
             trainer.close()
