@@ -532,8 +532,12 @@ def _check_boxes(boxes: torch.Tensor, box_valid: torch.Tensor) -> None:
     if box_valid.dtype != torch.bool:
         raise ValueError(f"box_valid must be a bool tensor, got {box_valid.dtype}")
     # Only valid slots must hold finite boxes; unused slots may carry anything (as in sample_maps).
-    bad = box_valid & ~torch.isfinite(boxes).all(-1)
-    if bool(bad.any()):
+    # One reduction when every slot is finite (the usual case); the exact test only otherwise.
+    if boxes.numel() and not math.isfinite(float(boxes.sum())):
+        bad = box_valid & ~torch.isfinite(boxes).all(-1)
+    else:
+        bad = None
+    if bad is not None and bool(bad.any()):
         index = tuple(bad.nonzero()[0].tolist())
         raise ValueError(f"boxes holds NaN or inf values in a valid slot (index {index}: "
                          f"{boxes[index].tolist()})")
@@ -544,7 +548,9 @@ def _check_finite(**tensors: torch.Tensor) -> None:
     otherwise compare as collision-free and be called safe)."""
     for name, t in tensors.items():
         t = torch.as_tensor(t)
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+        # One reduction per tensor; a non-finite sum (NaN, inf, or an overflow) gets the exact test.
+        if t.is_floating_point() and t.numel() and not math.isfinite(float(t.sum())):
             where = (~torch.isfinite(t)).nonzero()
-            first = tuple(where[0].tolist()) if where.numel() else ()
-            raise ValueError(f"{name} holds NaN or inf values (first at index {first})")
+            if where.numel() or t.ndim == 0:
+                first = tuple(where[0].tolist()) if where.numel() else ()
+                raise ValueError(f"{name} holds NaN or inf values (first at index {first})")
