@@ -28,6 +28,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from semloco.benchmark import Protocol, evaluate, load_policy  # noqa: E402
+from semloco.cli import Parser  # noqa: E402
 from semloco.benchmark.protocol import density_key  # noqa: E402
 
 SNAPSHOT = re.compile(r"^(?P<stage>[A-Za-z0-9-]+)_(?P<steps>\d+)\.pt$")
@@ -49,7 +50,7 @@ def parse_run(spec: str) -> tuple[str, Path]:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="[NAME=]RUN_DIR", help="training run folders with snapshots/")
     p.add_argument("--stage", default="virtual", help="stage whose snapshots to evaluate (default virtual)")
     p.add_argument("--densities", type=float, nargs="+", default=[10.0, 25.0])

@@ -39,6 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys  # noqa: E402
+from semloco.cli import Parser  # noqa: E402
 from semloco.benchmark.metrics import FOOT_RADIUS, TOUCH_MARGIN, count_footsteps, support_contact  # noqa: E402
 from semloco.trajlog import DONE, NEAR_AABB, NEAR_VALID, Trajectory, load_trajectory  # noqa: E402
 
@@ -256,7 +257,7 @@ def analyse(paths: list[Path], avoid: float = AVOID_DISTANCE):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", type=Path, nargs="+", help="trajectory logs (.npz) of the benchmark")
     p.add_argument("--out", type=Path, default=Path("runs/collisions"))
     p.add_argument("--avoid", type=float, default=AVOID_DISTANCE,

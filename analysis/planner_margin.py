@@ -35,6 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys  # noqa: E402
+from semloco.cli import Parser  # noqa: E402
 from semloco.geometry import heading_to_world  # noqa: E402
 from semloco.perception import random_obstacles  # noqa: E402
 from semloco.planning import BehaviourParams, nominal_footholds, raibert_footholds, search_footholds  # noqa: E402
@@ -148,7 +149,7 @@ def _pick(rows, margin, grid_size, resolution):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--states", type=int, default=2000, help="planning states per density (default 2000)")
     p.add_argument("--densities", type=float, nargs="+", default=list(DENSITIES))
     p.add_argument("--clearance", type=float, default=0.04, help="clearance counted as clear (m)")

@@ -81,6 +81,7 @@ def raibert_footholds(nominal_xy: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"command must have shape [..., 3], got {tuple(command.shape)}")
     frequency = torch.as_tensor(frequency, dtype=nominal_xy.dtype, device=nominal_xy.device)
     duty = torch.as_tensor(duty, dtype=nominal_xy.dtype, device=nominal_xy.device)
+    _check_finite(nominal_xy=nominal_xy, command=command, frequency=frequency, duty=duty)
     if bool((frequency <= 0).any()):
         raise ValueError("frequency must be > 0")
     if bool(((duty <= 0) | (duty >= 1)).any()):
@@ -112,6 +113,7 @@ def predict_base_pose(base_pose: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"base_pose and command must have shape [..., 3], got "
                          f"{tuple(base_pose.shape)} and {tuple(command.shape)}")
     tau = torch.as_tensor(duration, dtype=base_pose.dtype, device=base_pose.device)
+    _check_finite(base_pose=base_pose, command=command, duration=tau)
     vx, vy, wz = command.unbind(-1)
     theta = wz * tau
     along = tau * torch.sinc(theta / torch.pi)                         # ∫ cos(ω t) dt
@@ -138,6 +140,7 @@ def box_collisions(points_xy: torch.Tensor, boxes: torch.Tensor, box_valid: torc
     _check_boxes(boxes, box_valid)
     if points_xy.shape[-1:] != (2,):
         raise ValueError(f"points_xy must have shape [..., P, 2], got {tuple(points_xy.shape)}")
+    _check_finite(points_xy=points_xy, foot_radius=torch.as_tensor(float(foot_radius)))
     x = points_xy[..., :, None, 0]
     y = points_xy[..., :, None, 1]
     b = boxes[..., None, :, :]
@@ -163,8 +166,9 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     if points_xy.shape[-1:] != (2,) or points_xy.shape[:-2] != grid_map.shape[:-2]:
         raise ValueError(f"points_xy must have shape [..., P, 2] with the batch of grid_map "
                          f"{tuple(grid_map.shape[:-2])}, got {tuple(points_xy.shape)}")
-    if not foot_radius >= 0:
-        raise ValueError(f"foot_radius must be >= 0, got {foot_radius}")
+    if not (math.isfinite(foot_radius) and foot_radius >= 0):
+        raise ValueError(f"foot_radius must be a finite value >= 0, got {foot_radius}")
+    _check_finite(points_xy=points_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)))
     batch = grid_map.shape[:-2]
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
@@ -221,8 +225,7 @@ def corridor_height(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.T
                          f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
     if height.shape != box_valid.shape:
         raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
-    for name, value in (("start_xy", start_xy), ("end_xy", end_xy), ("boxes", boxes), ("height", height)):
-        _check_finite(name, value)
+    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
     a = start_xy[..., :, None, :]                                                  # [..., L, 1, 2]
     d = (end_xy - start_xy)[..., :, None, :]
     b = boxes[..., None, :, :].to(start_xy.dtype)                                  # [..., 1, K, 4]
@@ -344,11 +347,6 @@ def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collisi
         raise ValueError(f"margin must be a finite value >= 0 (m), got {margin}")
 
 
-def _check_finite(name: str, value: torch.Tensor) -> None:
-    if not bool(torch.isfinite(value).all()):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
-
-
 def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Tensor:
     """``[..., 3]`` or ``[..., 4, 3]`` pose → ``[B, 4, 3]`` for the flattened batch."""
     if pose.shape == (*batch, 3):
@@ -401,13 +399,13 @@ def _unreachable(raibert: torch.Tensor, offsets: torch.Tensor, reach: ReachCheck
         raise ValueError(f"reach.base_height must be a scalar or have shape {tuple(batch)} or "
                          f"{(*batch, NUM_LEGS)}, got {tuple(height.shape)}")
     height = (height[..., None] if height.shape == batch else height).expand(*batch, NUM_LEGS)
-    _check_finite("reach.base_height", height)
+    _check_finite(**{"reach.base_height": height})
     height = height.reshape(num, NUM_LEGS)
     candidates = raibert[:, :, None, :] + offsets                                 # [B, 4, C, 2]
     out = ~reach.table.lookup(candidates, height)
     if reach.liftoff_pose is not None:
         lift = _per_leg_pose("reach.liftoff_pose", reach.liftoff_pose.to(raibert.dtype), batch)
-        _check_finite("reach.liftoff_pose", lift)
+        _check_finite(**{"reach.liftoff_pose": lift})
         out |= ~reach.table.lookup(world_to_heading(candidates, lift), height)
     return out
 
@@ -485,6 +483,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                          f"batch shape {tuple(batch)}")
     if method not in ("auto", "culled", "dense"):
         raise ValueError(f"method must be 'auto', 'culled' or 'dense', got {method!r}")
+    _check_finite(raibert_xy=raibert_xy, base_pose=base_pose)
     dtype, device = raibert_xy.dtype, raibert_xy.device
     pose = _per_leg_pose("base_pose", base_pose.to(dtype), batch)
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
@@ -530,7 +529,7 @@ def _swing_blocked(centre, c, s, offsets, swing: SwingCheck, boxes, valid, batch
         raise ValueError(f"swing.height must have shape {(*batch, k)}, got {tuple(height.shape)}")
     if not (math.isfinite(swing.step_height) and swing.step_height >= 0):
         raise ValueError(f"swing.step_height must be a finite value >= 0 (m), got {swing.step_height}")
-    _check_finite("swing.start_xy", start)
+    _check_finite(**{"swing.start_xy": start})
     start = start.reshape(num, NUM_LEGS, 2)
     tall = valid & (height.reshape(num, k) > swing.step_height)
     blocked = torch.zeros(num * NUM_LEGS, offsets.shape[0], dtype=torch.bool, device=centre.device)
@@ -667,6 +666,8 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
     if grid_map.shape != (*batch, *MAP_SHAPE):
         raise ValueError(f"grid_map must have shape {(*batch, *MAP_SHAPE)} to match raibert_xy, "
                          f"got {tuple(grid_map.shape)}")
+    _check_finite(raibert_xy=raibert_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)),
+                  **({} if frame_pose is None else {"frame_pose": frame_pose}))
     dtype, device = raibert_xy.dtype, raibert_xy.device
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
     if frame_pose is None:
@@ -709,3 +710,26 @@ def _check_boxes(boxes: torch.Tensor, box_valid: torch.Tensor) -> None:
                          f"got {tuple(box_valid.shape)}")
     if box_valid.dtype != torch.bool:
         raise ValueError(f"box_valid must be a bool tensor, got {box_valid.dtype}")
+    # Only valid slots must hold finite boxes; unused slots may carry anything (as in sample_maps).
+    # One reduction when every slot is finite (the usual case); the exact test only otherwise.
+    if boxes.numel() and not math.isfinite(float(boxes.sum())):
+        bad = box_valid & ~torch.isfinite(boxes).all(-1)
+    else:
+        bad = None
+    if bad is not None and bool(bad.any()):
+        index = tuple(bad.nonzero()[0].tolist())
+        raise ValueError(f"boxes holds NaN or inf values in a valid slot (index {index}: "
+                         f"{boxes[index].tolist()})")
+
+
+def _check_finite(**tensors: torch.Tensor) -> None:
+    """``ValueError`` naming the first argument holding NaN or inf (a NaN pose or target would
+    otherwise compare as collision-free and be called safe)."""
+    for name, t in tensors.items():
+        t = torch.as_tensor(t)
+        # One reduction per tensor; a non-finite sum (NaN, inf, or an overflow) gets the exact test.
+        if t.is_floating_point() and t.numel() and not math.isfinite(float(t.sum())):
+            where = (~torch.isfinite(t)).nonzero()
+            if where.numel() or t.ndim == 0:
+                first = tuple(where[0].tolist()) if where.numel() else ()
+                raise ValueError(f"{name} holds NaN or inf values (first at index {first})")
