@@ -124,3 +124,15 @@ def test_evaluating_a_checkpoint(checkpoint, tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert list(results) == ["tiny", "stand"]
     assert results["tiny"]["10"]["trials"] == 2
+
+
+def test_an_actor_with_foothold_inputs_exports_with_a_fifth_input():
+    from semloco.rl.export import example_inputs, input_names
+    from semloco.rl.networks import Actor, NetworkConfig
+
+    actor = Actor(NetworkConfig(actor_hidden=(16,), estimator_hidden=(8,), map_channels=(2, 2), map_features=4,
+                                foothold_inputs=True)).eval()
+    inputs = example_inputs(3, footholds=True)
+    assert input_names(actor)[-1] == ob.OBS_FOOTHOLDS and len(inputs) == 5
+    model = torch.jit.script(DeployablePolicy(actor))
+    torch.testing.assert_close(model(*inputs), actor(*inputs)[0], atol=1e-5, rtol=1e-5)

@@ -171,3 +171,36 @@ def test_density_curriculum_transform_sets_the_env_density():
     env.reset()
     assert torch.allclose(env.base_env.density, torch.tensor(1.0))
     check_env_specs(env)
+
+
+def test_foothold_observation_is_each_target_relative_to_its_foot_in_the_heading_frame():
+    tr = PolicyObservation(ObservationConfig(noise=False, footholds=True))
+    n = 2
+    td = _state(n, torch.Generator().manual_seed(5))
+    td[keys.MAPS] = torch.zeros(n, 2, 30, 24)
+    td[keys.BASE_POSE] = torch.tensor([[1.0, 2.0, 0.0], [1.0, 2.0, math.pi / 2]])
+    td[keys.FOOT_POS] = torch.tensor([1.2, 2.1, 0.02]).expand(n, 4, 3).clone()
+    td[keys.FOOT_TARGET_WORLD] = torch.tensor([1.3, 2.1]).expand(n, 4, 2).clone()   # 10 cm along world x
+    td[keys.FOOT_TARGET_SAFE] = torch.tensor([True, False, True, True]).expand(n, 4).clone()
+    out = tr._reset(None, td.clone())[ob.OBS_FOOTHOLDS]
+    assert out.shape == (n, ob.FOOTHOLD_DIM)
+    # yaw 0: +x of the heading frame; yaw 90°: world +x is the heading frame's −y; × 5
+    torch.testing.assert_close(out[0, :8].view(4, 2), torch.tensor([[0.5, 0.0]] * 4))
+    torch.testing.assert_close(out[1, :8].view(4, 2), torch.tensor([[0.0, -0.5]] * 4), atol=1e-6, rtol=0)
+    assert out[:, 8:].tolist() == [[1.0, 0.0, 1.0, 1.0]] * 2
+
+
+def test_an_actor_with_foothold_inputs_reads_them_and_the_chain_writes_them():
+    from semloco.rl.networks import Actor, NetworkConfig
+
+    task = _small_task(observation=ObservationConfig(footholds=True))
+    env = make_env(task)
+    check_env_specs(env)
+    td = env.reset()
+    actor = Actor(NetworkConfig(actor_hidden=(16,), estimator_hidden=(8,), map_channels=(2, 2), map_features=4,
+                                foothold_inputs=True))
+    assert actor.in_keys[-1] == ob.OBS_FOOTHOLDS
+    loc, _ = actor(*[td[k] for k in actor.in_keys])
+    assert loc.shape == (3, 12)
+    with pytest.raises(ValueError, match="footholds"):
+        actor(*[td[k] for k in actor.in_keys[:-1]])

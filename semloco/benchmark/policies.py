@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from semloco import robot
-from semloco.rl.networks import ACTOR_IN_KEYS, LIN_VEL_ESTIMATE, Actor
+from semloco.rl.networks import LIN_VEL_ESTIMATE, Actor
 from semloco.rl.task import TaskConfig
 
 BUILTIN_POLICIES: tuple[str, ...] = ("stand", "blind-walk", "planned-walk")
@@ -69,18 +69,18 @@ class StandPolicy(TensorDictModuleBase):
 class ActorPolicy(TensorDictModuleBase):
     """The trained actor's mean action (what the Gaussian policy outputs in deterministic mode).
 
-    Reads :data:`semloco.rl.networks.ACTOR_IN_KEYS`; writes ``action [N, 12]`` and the velocity
+    Reads the actor's ``in_keys`` (:func:`semloco.rl.networks.actor_in_keys`); writes ``action [N, 12]`` and the velocity
     estimate ``lin_vel_estimate [N, 3]``.
     """
 
     def __init__(self, actor: Actor):
         super().__init__()
         self.actor = actor.eval()
-        self.in_keys, self.out_keys = list(ACTOR_IN_KEYS), ["action", LIN_VEL_ESTIMATE]
+        self.in_keys, self.out_keys = list(actor.in_keys), ["action", LIN_VEL_ESTIMATE]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        loc, v_hat = self.actor(*[tensordict.get(k) for k in ACTOR_IN_KEYS])
+        loc, v_hat = self.actor(*[tensordict.get(k) for k in self.in_keys])
         tensordict.set("action", loc)
         tensordict.set(LIN_VEL_ESTIMATE, v_hat)
         return tensordict

@@ -425,6 +425,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"probe_seconds: must be a finite number >= 0, got {cfg.probe_seconds}")
     if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
         raise ValueError(f"device: {cfg.device!r} is not 'auto', 'cpu' or 'cuda'")
+    if cfg.networks.foothold_inputs != cfg.task.observation.footholds:
+        raise ValueError(f"networks.foothold_inputs ({cfg.networks.foothold_inputs}) and "
+                         f"task.observation.footholds ({cfg.task.observation.footholds}) must agree: the env "
+                         f"writes obs_footholds exactly when the actor reads them")
     for i in cfg.active_stages():
         st = cfg.stages[i]
         if isinstance(st.obstacle_classes, str):

@@ -13,6 +13,8 @@ Writes into ``DIR``:
   obs_behaviour  [B, 13]         B_t (``behaviour.fields``)
   obs_proprio    [B, 54]         ω·s_ω, g, q − q₀, q̇·s_q̇, a_{t-1}, a_{t-2} (no v̂)
   obs_maps       [B, 2, 30, 24]  elevation (clipped, scaled), semantic cost; heading frame
+  obs_footholds  [B, 12]         only for an actor trained with them: each foot's planned target
+                                 minus the foot (heading frame) × ``foothold_scale``, safe flags
   ============== =============== ===========================================================
 
   Output ``action [B, 12]``: the mean action; PD target = default pose + action_scale · action.
@@ -33,6 +35,7 @@ import json
 import warnings
 from dataclasses import asdict
 from pathlib import Path
+from typing import Optional
 
 import torch
 from torch import nn
@@ -48,6 +51,7 @@ from semloco.rl.networks import _PROPRIO_IN_VECTOR, Actor
 FORMAT_NAME = "semloco-policy"
 FORMAT_VERSION = 1
 INPUT_NAMES = ("obs_command", "obs_behaviour", "obs_proprio", "obs_maps")
+"""The paper's inputs; :func:`input_names` gives an actor's."""
 OUTPUT_NAMES = ("action",)
 ONNX_OPSET = 17
 
@@ -60,6 +64,11 @@ PROPRIO_ENV_PARTS = (
     ("second_last_action", 12, "action a_{t-2}"),
 )
 """``obs_proprio`` in order: O_t's proprioception without the estimated velocity v̂."""
+
+
+def input_names(actor: Actor) -> tuple[str, ...]:
+    """The exported inputs of ``actor``: :data:`INPUT_NAMES` (+ ``obs_footholds`` when it reads them)."""
+    return INPUT_NAMES + ((ob.OBS_FOOTHOLDS,) if ob.OBS_FOOTHOLDS in actor.in_keys else ())
 
 
 class DeployablePolicy(nn.Module):
@@ -86,20 +95,24 @@ class DeployablePolicy(nn.Module):
         self.eval()
 
     def forward(self, obs_command: torch.Tensor, obs_behaviour: torch.Tensor, obs_proprio: torch.Tensor,
-                obs_maps: torch.Tensor) -> torch.Tensor:
+                obs_maps: torch.Tensor, obs_footholds: Optional[torch.Tensor] = None) -> torch.Tensor:
         proprio = ((obs_proprio - self.proprio_mean) / self.proprio_denominator).clamp(-self.clip, self.clip)
         v_hat = self.estimator(proprio)
         vector = torch.cat([obs_command, obs_behaviour, v_hat, obs_proprio], -1)
+        if obs_footholds is not None:
+            vector = torch.cat([vector, obs_footholds], -1)
         vector = ((vector - self.vector_mean) / self.vector_denominator).clamp(-self.clip, self.clip)
         features = self.head(self.conv(obs_maps))
         return self.mlp(torch.cat([vector, features], -1))
 
 
-def example_inputs(batch: int = 1, generator: torch.Generator | None = None) -> tuple[torch.Tensor, ...]:
-    """Random observation parts of the exported policy's input shapes."""
+def example_inputs(batch: int = 1, generator: torch.Generator | None = None,
+                   footholds: bool = False) -> tuple[torch.Tensor, ...]:
+    """Random observation parts of the exported policy's input shapes (with ``obs_footholds``)."""
     g = generator if generator is not None else torch.Generator().manual_seed(0)
-    return (torch.randn(batch, 3, generator=g), torch.randn(batch, 13, generator=g),
-            torch.randn(batch, ob.PROPRIO_ENV_DIM, generator=g), torch.rand(batch, 2, *MAP_SHAPE, generator=g))
+    parts = (torch.randn(batch, 3, generator=g), torch.randn(batch, 13, generator=g),
+             torch.randn(batch, ob.PROPRIO_ENV_DIM, generator=g), torch.rand(batch, 2, *MAP_SHAPE, generator=g))
+    return parts + ((torch.randn(batch, ob.FOOTHOLD_DIM, generator=g),) if footholds else ())
 
 
 def deployment_metadata(task, checkpoint: dict, source: str) -> dict:
@@ -121,7 +134,11 @@ def deployment_metadata(task, checkpoint: dict, source: str) -> dict:
             {"name": "obs_maps", "shape": [-1, 2, *MAP_SHAPE],
              "content": "channel 0: elevation above the floor (m) clipped to [0, elevation_clip] times "
                         "elevation_scale; channel 1: semantic cost in [0, 1]; zeros when blind"},
-        ],
+        ] + ([{"name": ob.OBS_FOOTHOLDS, "shape": [-1, ob.FOOTHOLD_DIM],
+               "parts": [{"name": n, "size": s} for n, s in ob.FOOTHOLD_PARTS],
+               "content": "per foot (FL, FR, RL, RR): planned target minus foot position, heading frame "
+                          "(x, y) times foothold_scale; then the four safe flags (0/1)"}]
+             if obs.footholds else []),
         "outputs": [{"name": "action", "shape": [-1, robot.NUM_JOINTS],
                      "content": "mean action; joint target = default_joint_pos + action_scale * action, "
                                 "after clipping the action to [-clip_actions, clip_actions]"}],
@@ -150,14 +167,16 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
     actor, task, ck = load_actor(checkpoint, "--checkpoint")
     out = writable_dir(out, "--out")
     model = DeployablePolicy(actor)
+    names = input_names(actor)
     paths = {"torchscript": out / "policy.pt", "onnx": out / "policy.onnx", "json": out / "policy.json"}
-    batch_axis = {name: {0: "batch"} for name in INPUT_NAMES + OUTPUT_NAMES}
+    batch_axis = {name: {0: "batch"} for name in names + OUTPUT_NAMES}
     with warnings.catch_warnings():
         # TorchScript and the TorchScript-based ONNX exporter are deprecated in favour of
         # torch.export, but they are what robot-side runtimes load, and the latter needs no onnxscript.
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.script(model).save(str(paths["torchscript"]))
-        torch.onnx.export(model, example_inputs(2), str(paths["onnx"]), input_names=list(INPUT_NAMES),
+        torch.onnx.export(model, example_inputs(2, footholds=len(names) > len(INPUT_NAMES)), str(paths["onnx"]),
+                          input_names=list(names),
                           output_names=list(OUTPUT_NAMES), dynamic_axes=batch_axis, opset_version=ONNX_OPSET,
                           dynamo=False)
     paths["json"].write_text(json.dumps(deployment_metadata(task, ck, str(checkpoint)), indent=1))

@@ -36,6 +36,9 @@ class NetworkConfig:
     map_features: int = 64
     init_log_std: float = 0.0
     """log σ of the Gaussian at initialisation."""
+    foothold_inputs: bool = False
+    """The actor also reads ``obs_footholds`` (each foot's target relative to it, the safe flags),
+    appended to O_t's vector part; the task's ``ObservationConfig(footholds=True)`` writes it."""
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
@@ -120,29 +123,38 @@ class Actor(nn.Module):
 
     def __init__(self, config: NetworkConfig = NetworkConfig(), num_actions: int = 12):
         super().__init__()
-        self.normalizer = EmpiricalNormalizer(ob.VECTOR_DIM)
+        self.vector_dim = ob.VECTOR_DIM + (ob.FOOTHOLD_DIM if config.foothold_inputs else 0)
+        self.in_keys = actor_in_keys(config)
+        self.normalizer = EmpiricalNormalizer(self.vector_dim)
         self.estimator = mlp((ob.PROPRIO_ENV_DIM,) + tuple(config.estimator_hidden), 3)
         self.encoder = MapEncoder(config.map_channels, config.map_features)
-        self.mlp = mlp((ob.VECTOR_DIM + config.map_features,) + tuple(config.actor_hidden), num_actions, last_gain=0.01)
+        self.mlp = mlp((self.vector_dim + config.map_features,) + tuple(config.actor_hidden), num_actions,
+                       last_gain=0.01)
 
     def estimate_velocity(self, proprio: torch.Tensor) -> torch.Tensor:
         """v̂ ``[N, 3]`` (m/s, body frame) from proprioception without v̂ ``[N, 54]``."""
         return self.estimator(self.normalizer(proprio, _PROPRIO_IN_VECTOR))
 
-    def act(self, observation: torch.Tensor) -> torch.Tensor:
-        """Mean action ``[N, 12]`` from the flat O_t ``[N, 1513]``."""
-        vector = self.normalizer(observation[..., : ob.VECTOR_DIM])
+    def act(self, observation: torch.Tensor, footholds: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean action ``[N, 12]`` from the flat O_t ``[N, 1513]`` (and ``obs_footholds [N, 12]``
+        when the actor reads them)."""
+        vector = observation[..., : ob.VECTOR_DIM]
+        if footholds is not None:
+            vector = torch.cat([vector, footholds], -1)
         maps = observation[..., ob.VECTOR_DIM:].reshape(*observation.shape[:-1], 2, *MAP_SHAPE)
-        return self.mlp(torch.cat([vector, self.encoder(maps)], -1))
+        return self.mlp(torch.cat([self.normalizer(vector), self.encoder(maps)], -1))
 
     def observation(self, command, behaviour, proprio, maps) -> torch.Tensor:
         """O_t ``[N, 1513]`` with v̂ from the estimator (detached)."""
         v_hat = self.estimate_velocity(proprio).detach()
         return ob.assemble_observation(command, behaviour, v_hat, proprio, maps)
 
-    def forward(self, command, behaviour, proprio, maps):
+    def forward(self, command, behaviour, proprio, maps, footholds=None):
+        if (footholds is not None) != (self.vector_dim > ob.VECTOR_DIM):
+            raise ValueError(f"this actor reads {self.in_keys}; footholds "
+                             f"{'missing' if footholds is None else 'given but not used'}")
         obs = self.observation(command, behaviour, proprio, maps)
-        return self.act(obs), obs[..., ob.PROPRIO_SLICES["lin_vel_estimate"]]
+        return self.act(obs, footholds), obs[..., ob.PROPRIO_SLICES["lin_vel_estimate"]]
 
 
 class Critic(nn.Module):
@@ -164,6 +176,14 @@ class Critic(nn.Module):
 
 
 ACTOR_IN_KEYS = [ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS]
+"""The paper's actor inputs; :func:`actor_in_keys` gives a config's."""
+
+
+def actor_in_keys(config: NetworkConfig) -> list[str]:
+    """What an actor of ``config`` reads: :data:`ACTOR_IN_KEYS`, plus ``obs_footholds`` when used."""
+    return ACTOR_IN_KEYS + ([ob.OBS_FOOTHOLDS] if config.foothold_inputs else [])
+
+
 CRITIC_IN_KEYS = [ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.CRITIC_STATE, ob.CRITIC_MAPS]
 LIN_VEL_ESTIMATE = "lin_vel_estimate"
 
@@ -174,7 +194,7 @@ def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -
     Reads :data:`ACTOR_IN_KEYS`; writes ``loc``, ``scale``, ``action``, the log-probability and
     ``lin_vel_estimate``.
     """
-    core = TensorDictModule(actor, in_keys=ACTOR_IN_KEYS, out_keys=["loc_raw", LIN_VEL_ESTIMATE])
+    core = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw", LIN_VEL_ESTIMATE])
     scale = TensorDictModule(AddStateIndependentNormalScale(num_actions, scale_mapping="exp",
                                                             init_value=init_log_std),
                              in_keys=["loc_raw"], out_keys=["loc", "scale"])

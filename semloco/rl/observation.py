@@ -25,6 +25,7 @@ OBS_MAPS = "obs_maps"                  # [N, 2, 30, 24]
 CRITIC_STATE = "critic_state"          # [N, CRITIC_STATE_DIM] privileged state
 CRITIC_MAPS = "critic_maps"            # [N, 2, 30, 24] noiseless maps
 LIN_VEL_TARGET = "lin_vel_target"      # [N, 3] true body-frame velocity, the estimator's label
+OBS_FOOTHOLDS = "obs_footholds"        # [N, 12] optional: where each foot is to land (FOOTHOLD_PARTS)
 
 MAP_CELLS = MAP_SHAPE[0] * MAP_SHAPE[1]
 
@@ -62,6 +63,12 @@ MAP_SLICES: dict[str, slice] = {
 }
 VECTOR_DIM = OBS_SLICES["maps"].start
 """Entries of O_t before the maps (73): the part that goes to the MLP directly."""
+
+FOOTHOLD_PARTS: tuple[tuple[str, int], ...] = (("target_minus_foot", 8), ("target_safe", 4))
+"""The optional ``obs_footholds`` part (``ObservationConfig(footholds=True)``): per foot (FL, FR, RL,
+RR) the planner's target minus the foot's position, heading frame (x, y) × ``foothold_scale``,
+then the four safe flags (0/1). Appended after O_t's 73 vector entries when the actor uses it."""
+FOOTHOLD_DIM = sum(n for _, n in FOOTHOLD_PARTS)
 
 CRITIC_STATE_PARTS: tuple[tuple[str, int], ...] = (
     ("lin_vel", 3), ("base_height", 1), ("foot_target", 8), ("foot_target_safe", 4),

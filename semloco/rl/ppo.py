@@ -26,7 +26,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor,
+from semloco.rl.networks import (CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor,
                                  make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
@@ -163,7 +163,7 @@ class PPOTrainer:
                                        exploration_type=ExplorationType.RANDOM)
         self._iterator = iter(self.collector)
         self._loss_keys = tuple(dict.fromkeys(
-            list(ACTOR_IN_KEYS) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+            list(self.actor_net.in_keys) + list(CRITIC_IN_KEYS) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
@@ -296,7 +296,10 @@ class PPOTrainer:
     def _update_normalizers(self, data: TensorDictBase) -> None:
         a, c = self.actor_net, self.critic_net
         obs = a.observation(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO], data[ob.OBS_MAPS])
-        a.normalizer.update(obs[..., :ob.VECTOR_DIM])
+        vector = obs[..., :ob.VECTOR_DIM]
+        if ob.OBS_FOOTHOLDS in a.in_keys:
+            vector = torch.cat([vector, data[ob.OBS_FOOTHOLDS]], -1)
+        a.normalizer.update(vector)
         c.normalizer.update(c.vector(data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO],
                                      data[ob.CRITIC_STATE]))
 

@@ -30,7 +30,7 @@ from semloco.rl.transforms import (DensityCurriculumTransform, MultiplicativeRew
 ABLATIONS = ("blind", "no-virtual-stage", "strict-clearance", "no-semantic")
 
 LEARNER_KEYS = (
-    ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS, ob.CRITIC_STATE, ob.CRITIC_MAPS,
+    ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS, ob.OBS_FOOTHOLDS, ob.CRITIC_STATE, ob.CRITIC_MAPS,
     ob.LIN_VEL_TARGET, keys.COMMAND, keys.FOOT_OBSTACLE_CONTACT, keys.BODY_CONTACT, keys.FOOT_SWING,
     keys.DENSITY, "reward_terms",
 )

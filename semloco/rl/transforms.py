@@ -19,7 +19,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from semloco import keys, robot
-from semloco.geometry import MAP_SHAPE
+from semloco.geometry import MAP_SHAPE, world_to_heading
 from semloco.planning.gait import split_behaviour, swing_height_reference, swing_height_reference_strict
 from semloco.rl import observation as ob
 from semloco.rl.commands import DensityConfig, DensityCurriculum, heading_velocity
@@ -51,6 +51,13 @@ class ObservationConfig:
     """Add the noise above (training); False for evaluation and exact tests."""
     blind: bool = False
     """Zero the maps (the blind baseline)."""
+    footholds: bool = False
+    """Also write ``obs_footholds``: each foot's planned target relative to the foot and the safe
+    flags (:data:`semloco.rl.observation.FOOTHOLD_PARTS`), for an actor built with
+    ``NetworkConfig(foothold_inputs=True)``. Off in the paper's observation, which shows the
+    policy the maps only."""
+    foothold_scale: float = 5.0
+    """Scale of the target-minus-foot offsets (m): 0.2 m → 1."""
 
 
 class PolicyObservation(Transform):
@@ -75,6 +82,10 @@ class PolicyObservation(Transform):
                      keys.JOINT_POS, keys.JOINT_VEL, keys.MAPS],
             out_keys=[ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS],
         )
+        if config.footholds:
+            self.in_keys = self.in_keys + [keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE, keys.FOOT_POS,
+                                           keys.BASE_POSE]
+            self.out_keys = self.out_keys + [ob.OBS_FOOTHOLDS]
         self.config = config
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.register_buffer("_default", robot.default_joint_pos())
@@ -100,6 +111,12 @@ class PolicyObservation(Transform):
         td.set(ob.OBS_BEHAVIOUR, td.get(keys.BEHAVIOUR).clone())
         td.set(ob.OBS_PROPRIO, proprio)
         td.set(ob.OBS_MAPS, scale_maps(td.get(keys.MAPS), cfg))
+        if cfg.footholds:
+            pose = td.get(keys.BASE_POSE)
+            offset = (world_to_heading(td.get(keys.FOOT_TARGET_WORLD), pose)
+                      - world_to_heading(td.get(keys.FOOT_POS)[..., :2], pose))
+            td.set(ob.OBS_FOOTHOLDS, torch.cat([offset.reshape(n, -1) * cfg.foothold_scale,
+                                                td.get(keys.FOOT_TARGET_SAFE).float()], -1))
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -121,6 +138,8 @@ class PolicyObservation(Transform):
         observation_spec[ob.OBS_BEHAVIOUR] = f(13)
         observation_spec[ob.OBS_PROPRIO] = f(ob.PROPRIO_ENV_DIM)
         observation_spec[ob.OBS_MAPS] = f(2, *MAP_SHAPE)
+        if self.config.footholds:
+            observation_spec[ob.OBS_FOOTHOLDS] = f(ob.FOOTHOLD_DIM)
         return observation_spec
 
 
