@@ -99,3 +99,13 @@ def test_two_collector_processes(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert summary["stages"]["virtual"]["env_steps"] == 128 and len(rows) == 6
     assert int(rows[0]["env_steps"]) == 8 * 4
+
+
+def test_snapshots_are_slim_and_taken_every_so_many_env_steps(tmp_path):
+    overrides = TINY + ["snapshot_every_steps=64"]
+    cfg = build_config("smoke", overrides, None, 1)
+    train(cfg, tmp_path, overrides=overrides, progress=False, max_iterations=4)   # 32 env steps each
+    names = sorted(p.name for p in (tmp_path / "snapshots").glob("*.pt"))
+    assert names == ["virtual_000000064.pt", "virtual_000000128.pt"]
+    snap = load_checkpoint(tmp_path / "snapshots" / names[-1])
+    assert snap["slim"] and snap["trainer"]["env_steps"] == 128 and "optimizer" not in snap["trainer"]
