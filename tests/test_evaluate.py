@@ -235,10 +235,13 @@ def test_statistics_edge_cases():
 # ------------------------------------------------------------------------------ protocol
 def test_protocol_defaults_are_the_papers_and_bad_values_are_named():
     p = Protocol()
-    assert p.densities == (10.0, 15.0, 20.0, 25.0) and p.forward_speed == 0.4 and p.obstacle_mode == "rigid"
+    assert p.densities == (10.0, 15.0, 20.0, 25.0) and p.forward_speed == 0.4 and p.obstacle_mode == "movable"
     assert (p.track_length, p.track_width, p.time_limit_s) == (10.0, 2.0, 50.0)
     cfg = p.env_config(25.0, 4, nthread=1)
-    assert cfg.layout == "track" and cfg.obstacle_mode == "rigid" and cfg.init_joint_noise == 0.0
+    assert cfg.layout == "track" and cfg.obstacle_mode == "movable" and cfg.init_joint_noise == 0.0
+    assert cfg.separate and cfg.num_dynamic == 16
+    static = Protocol(obstacle_mode="rigid").env_config(25.0, 4, nthread=1)
+    assert static.obstacle_mode == "rigid" and not static.separate and static.num_dynamic == 0
     assert cfg.episode_steps == 2500 and not cfg.domain_randomization.changes_model
     for bad, field in (({"densities": ()}, "densities"), ({"densities": (10.0, 10.0)}, "densities"),
                        ({"trials": 0}, "trials"), ({"time_limit_s": 0.0}, "time_limit_s"),

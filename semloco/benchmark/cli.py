@@ -3,7 +3,8 @@
 Protocol (:class:`Protocol`; ``docs/evaluation.md`` gives the reasons):
 
 * a straight track 10 m long (world x from the start at 0) and 2 m wide (``|y| ≤ 1``), obstacles
-  of the whole catalogue, **rigid**, at 10, 15, 20 and 25 obstacles per m²;
+  of the whole catalogue, **movable** rigid bodies (``--obstacle-mode rigid``: immovable static
+  boxes, as in the first tables), at 10, 15, 20 and 25 obstacles per m²;
 * trial ``i`` of density ρ runs layout ``i`` of ρ (:func:`semloco.envs.layout.sample_track_layout`,
   a function of ``(layout_seed, ρ, i)`` only), from the home pose at the origin with yaw 0 and no
   joint noise, so every policy meets the same scenes and a trial is repeatable on its own;
@@ -43,7 +44,7 @@ import sys
 from pathlib import Path
 
 from semloco.benchmark.policies import load_policy, unique_names
-from semloco.benchmark.protocol import PAPER_DENSITIES, Protocol
+from semloco.benchmark.protocol import EVAL_MODES, PAPER_DENSITIES, Protocol
 from semloco.benchmark.report import (
     format_table,
     merge_results,
@@ -71,7 +72,8 @@ def main(argv=None) -> Evaluation | None:
                    help="heading-hold gain (1/s); 0 commands no yaw rate")
     p.add_argument("--lateral-gain", type=float, default=Protocol.lateral_gain,
                    help="centre-line hold gain (1/s); 0 commands no lateral velocity")
-    p.add_argument("--obstacle-mode", choices=("rigid", "virtual"), default="rigid")
+    p.add_argument("--obstacle-mode", choices=EVAL_MODES, default=Protocol.obstacle_mode,
+                   help="movable (default: rigid bodies the robot can push), rigid (static) or virtual")
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render one trial per policy (FILE_<policy>.mp4 when several policies)")
     p.add_argument("--video-density", type=float, default=None, help="density of the video (default: the first)")

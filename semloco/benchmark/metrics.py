@@ -21,6 +21,15 @@ Definitions (the evaluation protocol is in :mod:`semloco.benchmark` and ``docs/e
 * **leg_contact** (%): policy steps on which a hip, thigh or calf touched anything.
 * **trunk_contact** (%): trials ended by a trunk (or head) contact.
 
+Harm to the scene (movable obstacles only; :meth:`semloco.envs.Go2Env.scene_harm` at the end of
+each trial, over the whole track layout; means per trial):
+
+* **displaced**: obstacles whose centre moved more than 1 cm from where the layout put it;
+* **displacement** (m): the sum of those obstacles' displacements;
+* **displaced_weighted**: the sum of their fragilities φ (a phone pushed aside counts 1, a
+  notebook 0.2);
+* **tipped**: obstacles left on another face than the one they were placed on.
+
 Confidence intervals (95 %): D by the normal approximation (mean ± 1.96 standard errors over
 trials); S by the Wilson score interval; the pooled ratios (C, C_weighted, leg_contact) by the
 normal approximation of a ratio estimator clustered by trial (delta method), since footsteps of
@@ -265,12 +274,20 @@ class TrialRecords:
     """Sum over colliding footsteps of the largest fragility each touched."""
     leg_contact_steps: torch.Tensor
     """Policy steps with a hip, thigh or calf contact (long)."""
+    displaced: torch.Tensor
+    """Obstacles displaced by more than 1 cm by the end of the trial (long; 0 unless movable)."""
+    displacement: torch.Tensor
+    """Their summed displacement (m)."""
+    displaced_fragility: torch.Tensor
+    """Their summed fragility φ."""
+    tipped: torch.Tensor
+    """Obstacles tipped over by the end of the trial (long)."""
 
     @classmethod
     def empty(cls, m: int) -> "TrialRecords":
         long = lambda: torch.zeros(m, dtype=torch.long)  # noqa: E731
         return cls(long(), torch.full((m,), -1, dtype=torch.long), torch.zeros(m), torch.zeros(m), long(), long(),
-                   long(), torch.zeros(m), long())
+                   long(), torch.zeros(m), long(), long(), torch.zeros(m), torch.zeros(m), long())
 
     def __len__(self) -> int:
         return int(self.outcome.shape[0])
@@ -335,11 +352,17 @@ def ratio_ci(numerator: torch.Tensor, denominator: torch.Tensor, z: float = Z_95
     return r, low, r + half
 
 
-def summarize(records: TrialRecords, length: float) -> dict:
+HARM_METRICS = ("displaced", "displacement", "displaced_weighted", "tipped")
+"""Summary keys of the harm done to the scene (module docstring), per trial."""
+
+
+def summarize(records: TrialRecords, length: float, movable: bool = False) -> dict:
     """The table entry of one (policy, density): D, S, C and the rest, with 95 % intervals.
 
     Percentages are in %, D in m; ``*_ci`` are ``[low, high]``; undefined values (C without any
-    footstep) are NaN. ``outcomes`` gives the percentage of trials ending each way.
+    footstep) are NaN. ``outcomes`` gives the percentage of trials ending each way. The harm
+    metrics (:data:`HARM_METRICS`, means per trial with normal intervals) are NaN unless the
+    obstacles were ``movable`` (static ones cannot be displaced).
     """
     m = len(records)
     if m == 0:
@@ -353,6 +376,11 @@ def summarize(records: TrialRecords, length: float) -> dict:
     w, w_lo, w_hi = pct(ratio_ci(records.harm, records.footsteps))
     leg, leg_lo, leg_hi = pct(ratio_ci(records.leg_contact_steps, records.policy_steps))
     trunk, trunk_lo, trunk_hi = pct(wilson_ci(int((records.outcome == TRUNK_CONTACT).sum()), m))
+    harm = {}
+    for key, t in zip(HARM_METRICS, (records.displaced, records.displacement, records.displaced_fragility,
+                                     records.tipped)):
+        v, lo, hi = mean_ci(t) if movable else (math.nan,) * 3
+        harm[key], harm[f"{key}_ci"] = v, [lo, hi]
     return {
         "D": d, "S": s, "C": c, "C_weighted": w, "leg_contact": leg, "trunk_contact": trunk,
         "D_ci": [d_lo, d_hi], "S_ci": [s_lo, s_hi], "C_ci": [c_lo, c_hi], "C_weighted_ci": [w_lo, w_hi],
@@ -362,4 +390,5 @@ def summarize(records: TrialRecords, length: float) -> dict:
         "mean_duration_s": float(records.duration_s.double().mean()),
         "track_length": float(length),
         "outcomes": {name: 100.0 * float((records.outcome == i).sum()) / m for i, name in enumerate(OUTCOMES)},
+        **harm,
     }

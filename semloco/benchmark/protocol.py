@@ -28,6 +28,8 @@ from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import MultiplicativeReward, PrivilegedObservation
 
 PAPER_DENSITIES = (10.0, 15.0, 20.0, 25.0)
+EVAL_MODES = ("movable", "rigid", "virtual")
+"""Obstacle modes a benchmark can run (``semloco.envs.EnvConfig.obstacle_mode``)."""
 
 
 @dataclass(frozen=True)
@@ -46,10 +48,14 @@ class Protocol:
     """Track width; the base leaving ``|y| ≤ width / 2`` fails the trial (m)."""
     time_limit_s: float = 50.0
     """Simulated seconds before a trial times out (a failure)."""
-    obstacle_mode: str = "rigid"
-    """``"rigid"`` (the paper's evaluation) or ``"virtual"``."""
+    obstacle_mode: str = "movable"
+    """``"movable"`` (rigid bodies the robot can push away: the paper's evaluation), ``"rigid"``
+    (immovable static boxes) or ``"virtual"``."""
     layout_seed: int = 0
     """Seed of the layout family."""
+    dynamic_slots: int | None = None
+    """Movable mode: free bodies per env (``EnvConfig.dynamic_slots``; None: the env's default for
+    the density)."""
     heading_gain: float = 0.5
     """Yaw-rate command per radian of heading error (1/s); 0 commands ω_z = 0."""
     max_yaw_rate: float = 0.5
@@ -74,8 +80,8 @@ class Protocol:
         for name in ("forward_speed", "track_length", "track_width", "time_limit_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        if self.obstacle_mode not in ("rigid", "virtual"):
-            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not 'rigid' or 'virtual'")
+        if self.obstacle_mode not in EVAL_MODES:
+            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not one of {EVAL_MODES}")
         if self.heading_gain < 0 or self.max_yaw_rate < 0:
             raise ValueError("heading_gain and max_yaw_rate must be >= 0")
         if self.lateral_gain < 0 or self.max_lateral_speed < 0:
@@ -94,6 +100,7 @@ class Protocol:
             max_density=float(density), obstacle_classes=CLASS_NAMES, layout="track",
             track=TrackConfig(length=self.track_length, width=self.track_width, layout_seed=self.layout_seed),
             init_joint_noise=0.0, domain_randomization=DomainRandomization(),
+            dynamic_slots=self.dynamic_slots if self.obstacle_mode == "movable" and density > 0 else None,
         )
 
     def task(self, policy_task: TaskConfig, density: float, num_envs: int, nthread: int | None = None,

@@ -12,29 +12,40 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
-from semloco.benchmark.metrics import OUTCOMES, TrialRecords
+from semloco.benchmark.metrics import HARM_METRICS, OUTCOMES, TrialRecords
 from semloco.benchmark.protocol import density_key
 from semloco.benchmark.runner import Evaluation
 from semloco.versions import package_versions
 
 # ------------------------------------------------------------------------------ reporting
 TABLE_METRICS = (("D", "D (m)", "{:.2f}"), ("S", "S (%)", "{:.1f}"), ("C", "C (%)", "{:.1f}"))
+HARM_TABLE_METRICS = (("displaced", "moved", "{:.1f}"), ("displaced_weighted", "φ·moved", "{:.1f}"))
+"""Harm columns of the printed table (objects displaced > 1 cm per trial, fragility-weighted),
+shown when some cell has them (movable obstacles)."""
+
+
+def _has_harm(summaries: dict[str, dict[str, dict]]) -> bool:
+    return any(isinstance(s.get("displaced"), float) and math.isfinite(s["displaced"])
+               for per_density in summaries.values() for s in per_density.values())
 
 
 def format_table(summaries: dict[str, dict[str, dict]], densities: tuple[float, ...]) -> str:
-    """The paper's layout: rows = policies, column groups = densities, each D / S / C."""
+    """The paper's layout: rows = policies, column groups = densities, each D / S / C, and the
+    harm to the scene (objects moved per trial, plain and fragility-weighted) with movable
+    obstacles."""
+    metrics = TABLE_METRICS + (HARM_TABLE_METRICS if _has_harm(summaries) else ())
     name_w = max([len("Policy")] + [len(p) for p in summaries])
     cell_w = 8
-    group_w = cell_w * len(TABLE_METRICS)
+    group_w = cell_w * len(metrics)
     line1 = " " * name_w + " | " + " | ".join(f"{density_key(d) + ' obstacles/m²':^{group_w}}" for d in densities)
     line2 = f"{'Policy':<{name_w}} | " + " | ".join(
-        "".join(f"{label:>{cell_w}}" for _, label, _ in TABLE_METRICS) for _ in densities)
+        "".join(f"{label:>{cell_w}}" for _, label, _ in metrics) for _ in densities)
     rows = [line1, line2, "-" * len(line2)]
     for name, per_density in summaries.items():
         cells = []
         for d in densities:
             s = per_density.get(density_key(d), {})
-            cells.append("".join(f"{_fmt(s.get(k), fmt):>{cell_w}}" for k, _, fmt in TABLE_METRICS))
+            cells.append("".join(f"{_fmt(s.get(k), fmt):>{cell_w}}" for k, _, fmt in metrics))
         rows.append(f"{name:<{name_w}} | " + " | ".join(cells))
     return "\n".join(rows)
 
@@ -55,7 +66,9 @@ def _json_ready(obj):
     return obj
 
 
-CSV_COLUMNS = ("D", "S", "C", "C_weighted", "leg_contact", "trunk_contact")
+CSV_COLUMNS = ("D", "S", "C", "C_weighted", "leg_contact", "trunk_contact") + HARM_METRICS
+"""Summary columns of ``results.csv`` (value, low, high); harm columns are empty for static or
+virtual obstacles and for evaluations written before they existed."""
 VERSIONS_KEY = "versions"
 """Entry of ``protocol.json`` holding :func:`semloco.versions.package_versions` of the run (a merge
 of runs on one stack keeps it once, of runs on several stacks keeps each folder's)."""
@@ -99,7 +112,8 @@ def _write_summary_csv(summaries: dict[str, dict[str, dict]], path: Path) -> Non
             for key, s in per_density.items():
                 row = [name, key]
                 for c in CSV_COLUMNS:
-                    row += [_csv(s[c]), _csv(s[f"{c}_ci"][0]), _csv(s[f"{c}_ci"][1])]
+                    v, ci = s.get(c), s.get(f"{c}_ci") or [None, None]
+                    row += [_csv(v), _csv(ci[0]), _csv(ci[1])]
                 row += [s["trials"], s["footsteps"], s["colliding_footsteps"], _csv(s["mean_duration_s"])]
                 row += [_csv(s["outcomes"][o]) for o in OUTCOMES]
                 w.writerow(row)
@@ -182,6 +196,8 @@ def parse_merge_spec(spec: str) -> tuple[Path, dict[str, str]]:
 
 
 def _csv(v):
+    if v is None:
+        return ""
     if isinstance(v, float):
         return "" if not math.isfinite(v) else f"{v:.6g}"
     return v
@@ -196,15 +212,16 @@ def plot_results(summaries: dict[str, dict[str, dict]], densities: tuple[float, 
     import numpy as np
 
     names = list(summaries)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+    panels = TABLE_METRICS + ((("displaced", "objects moved > 1 cm / trial", ""),) if _has_harm(summaries) else ())
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), constrained_layout=True)
     x = np.arange(len(densities))
     width = 0.8 / max(1, len(names))
-    for ax, (metric, label, _) in zip(axes, TABLE_METRICS):
+    for ax, (metric, label, _) in zip(axes, panels):
         for j, name in enumerate(names):
             vals, lo, hi = [], [], []
             for d in densities:
                 s = summaries[name][density_key(d)]
-                v = s[metric]
+                v = s.get(metric)
                 ok = v is not None and math.isfinite(v)
                 vals.append(v if ok else 0.0)
                 lo.append(max(0.0, v - s[f"{metric}_ci"][0]) if ok else 0.0)
@@ -212,7 +229,7 @@ def plot_results(summaries: dict[str, dict[str, dict]], densities: tuple[float, 
             pos = x + (j - (len(names) - 1) / 2) * width
             ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=name)
             for xp, d in zip(pos, densities):
-                v = summaries[name][density_key(d)][metric]
+                v = summaries[name][density_key(d)].get(metric)
                 if v is None or not math.isfinite(v):
                     ax.text(xp, 0, "n/a", ha="center", va="bottom", fontsize=7)
         if metric != "D":

@@ -86,7 +86,7 @@ def run_trials(env: TransformedEnv, policy, protocol: Protocol, layouts, *, on_s
     m = int(layouts.numel())
     if m == 0:
         raise ValueError("layouts: no trials to run")
-    rigid = base.config.obstacle_mode == "rigid"
+    rigid = base.config.physical_obstacles
     length, half_width = protocol.track_length, 0.5 * protocol.track_width
     records = TrialRecords.empty(m)
     trial = torch.full((n,), -1, dtype=torch.long)
@@ -138,6 +138,11 @@ def run_trials(env: TransformedEnv, policy, protocol: Protocol, layouts, *, on_s
                 records.colliding_footsteps[rows] = run.colliding[ended]
                 records.harm[rows] = run.harm[ended]
                 records.leg_contact_steps[rows] = run.leg_steps[ended]
+                harm = base.scene_harm()
+                records.displaced[rows] = harm["displaced"][ended]
+                records.displacement[rows] = harm["displacement"][ended]
+                records.displaced_fragility[rows] = harm["displaced_fragility"][ended]
+                records.tipped[rows] = harm["tipped"][ended]
                 if progress is not None:
                     progress.update(int(ended.sum()))
                 free = ended.nonzero().squeeze(1)
@@ -210,7 +215,8 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
             finally:
                 env.close()
             records[policy.name][key] = rec
-            summaries[policy.name][key] = summarize(rec, protocol.track_length)
+            summaries[policy.name][key] = summarize(rec, protocol.track_length,
+                                                    movable=protocol.obstacle_mode == "movable" and density > 0)
             if recorder is not None:
                 path = Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
                 recorder.save(path, policy=policy.name, source=policy.source, density=float(density),

@@ -5,6 +5,11 @@ Each class has ranges for its footprint (length ≥ width, metres), its height a
 boxes in the env's world frame, their long side along x or y at random. ``weight`` is the
 relative frequency of the class in a sampled layout.
 
+Each class also has the two physical figures of a movable obstacle (``obstacle_mode="movable"``):
+a bulk density (mass ÷ bounding-box volume, kg/m³; hollow things like mugs and boxes are light for
+their size) and a sliding friction coefficient against the floor. A phone of 15 × 7.3 × 0.8 cm then
+weighs 0.20 kg, a power bank 0.30 kg, a mug 0.34 kg, a 17.5 × 14 × 10 cm box 0.37 kg.
+
 Semantic classes (the label space of the segmenter and of :mod:`semloco.perception` fusion) are
 ``("floor",) + class names``; class 0, bare floor, costs 0.
 """
@@ -32,18 +37,24 @@ class ObstacleClass:
     """Semantic cost φ ∈ [0, 1]."""
     weight: float = 1.0
     """Relative sampling frequency in a layout."""
+    bulk_density: float = 500.0
+    """Mass per unit bounding-box volume (kg/m³) of a movable obstacle of this class."""
+    friction: float = 0.5
+    """Sliding friction coefficient against the floor of a movable obstacle."""
 
 
 CATALOGUE: tuple[ObstacleClass, ...] = (
-    ObstacleClass("cable", (0.30, 0.50), (0.006, 0.012), (0.006, 0.012), 0.6, 1.0),
-    ObstacleClass("smartphone", (0.140, 0.165), (0.068, 0.078), (0.007, 0.009), 1.0, 1.0),
-    ObstacleClass("power_bank", (0.090, 0.150), (0.060, 0.075), (0.015, 0.028), 0.9, 1.0),
-    ObstacleClass("tablet", (0.200, 0.250), (0.140, 0.170), (0.006, 0.008), 1.0, 0.5),
-    ObstacleClass("pen", (0.130, 0.150), (0.008, 0.012), (0.008, 0.012), 0.3, 0.7),
-    ObstacleClass("notebook", (0.180, 0.210), (0.130, 0.150), (0.005, 0.012), 0.2, 0.7),
-    ObstacleClass("stapler", (0.120, 0.160), (0.030, 0.045), (0.040, 0.060), 0.4, 0.5),
-    ObstacleClass("mug", (0.080, 0.095), (0.080, 0.095), (0.090, 0.110), 0.8, 0.5),
-    ObstacleClass("small_box", (0.100, 0.250), (0.080, 0.200), (0.050, 0.150), 0.5, 1.0),
+    ObstacleClass("cable", (0.30, 0.50), (0.006, 0.012), (0.006, 0.012), 0.6, 1.0, bulk_density=1500.0, friction=0.8),
+    ObstacleClass("smartphone", (0.140, 0.165), (0.068, 0.078), (0.007, 0.009), 1.0, 1.0,
+                  bulk_density=2300.0, friction=0.4),
+    ObstacleClass("power_bank", (0.090, 0.150), (0.060, 0.075), (0.015, 0.028), 0.9, 1.0,
+                  bulk_density=1750.0, friction=0.45),
+    ObstacleClass("tablet", (0.200, 0.250), (0.140, 0.170), (0.006, 0.008), 1.0, 0.5, bulk_density=2000.0, friction=0.4),
+    ObstacleClass("pen", (0.130, 0.150), (0.008, 0.012), (0.008, 0.012), 0.3, 0.7, bulk_density=800.0, friction=0.35),
+    ObstacleClass("notebook", (0.180, 0.210), (0.130, 0.150), (0.005, 0.012), 0.2, 0.7, bulk_density=850.0, friction=0.45),
+    ObstacleClass("stapler", (0.120, 0.160), (0.030, 0.045), (0.040, 0.060), 0.4, 0.5, bulk_density=800.0, friction=0.6),
+    ObstacleClass("mug", (0.080, 0.095), (0.080, 0.095), (0.090, 0.110), 0.8, 0.5, bulk_density=450.0, friction=0.5),
+    ObstacleClass("small_box", (0.100, 0.250), (0.080, 0.200), (0.050, 0.150), 0.5, 1.0, bulk_density=150.0, friction=0.5),
 )
 """Default catalogue. Heights below ~2 cm (cable, phone, tablet, pen, notebook, most power
 banks) are what a ToF elevation map loses in its noise."""
@@ -73,6 +84,15 @@ def class_index(name: str) -> int:
 def semantic_class_costs(dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
     """Fragility φ(c) per semantic class, ``[len(SEMANTIC_CLASSES)]`` (floor first, 0)."""
     return torch.tensor([0.0] + [c.fragility for c in CATALOGUE], dtype=dtype, device=device)
+
+
+def semantic_class_physics(dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
+    """Bulk density (kg/m³) and floor friction per semantic class, ``[len(SEMANTIC_CLASSES)]`` each
+    (index 0, bare floor, holds placeholders that no obstacle uses)."""
+    return {
+        "bulk_density": torch.tensor([1.0] + [c.bulk_density for c in CATALOGUE], dtype=dtype),
+        "friction": torch.tensor([1.0] + [c.friction for c in CATALOGUE], dtype=dtype),
+    }
 
 
 def class_table(names: tuple[str, ...] | None = None, dtype: torch.dtype = torch.float32,

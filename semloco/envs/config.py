@@ -13,8 +13,28 @@ from dataclasses import dataclass, field
 from semloco.envs.catalogue import CLASS_NAMES, class_index, max_half_diagonal
 from semloco.geometry import MAP_WINDOW_RADIUS
 
-OBSTACLE_MODES = ("none", "virtual", "rigid")
+OBSTACLE_MODES = ("none", "virtual", "rigid", "movable")
+PHYSICAL_MODES = ("rigid", "movable")
+"""Modes whose obstacles the robot can touch (MuJoCo contacts): static in ``rigid``, pushable in
+``movable``."""
 LAYOUTS = ("disk", "track")
+
+
+DEFAULT_REACH_MARGIN = 0.03
+"""See :attr:`EnvConfig.reach_margin`."""
+
+
+def dynamic_slots_for(density: float) -> int:
+    """Free bodies P a movable env needs at ``density`` (obstacles/m²): ``ceil(4 + 0.48 ρ)``, 9 at
+    10 /m² and 16 at 25 /m².
+
+    Measured by ``benchmarks/movable_reach.py`` (the track, the blind walk and a trained policy):
+    the obstacles within the default reach of the legs number at most 8 at 10 /m² and 12–13 at
+    25 /m² over every step of 32 trials (p99.9: 7 and 12); the rest of the pool holds boxes still
+    sliding or tumbling from a kick. Each free box resting on the floor costs about a tenth of the
+    physics rate of the static model (same benchmark), so the pool is no larger than that.
+    """
+    return max(4, math.ceil(4 + 0.48 * density))
 
 
 def _check(cond: bool, name: str, msg: str) -> None:
@@ -107,8 +127,9 @@ class EnvConfig:
     episode_length_s: float = 20.0
     """Truncation time (s)."""
     obstacle_mode: str = "virtual"
-    """``"none"``, ``"virtual"`` (obstacles only in the state, never collide: stage 1) or
-    ``"rigid"`` (they collide with the robot only: stage 2)."""
+    """``"none"``, ``"virtual"`` (obstacles only in the state, never collide: stage 1),
+    ``"movable"`` (rigid bodies the robot can push away and tip over: stage 2 and the benchmark) or
+    ``"rigid"`` (immovable static boxes that collide with the robot only)."""
     density: float = 10.0
     """Obstacles per m² of the layout. Per-env densities up to ``max_density`` can be set at
     run time (:meth:`Go2Env.set_density`) for a curriculum."""
@@ -126,6 +147,19 @@ class EnvConfig:
     so it must exceed the map window's circumradius plus the largest object's half-diagonal."""
     recycle_interval: int = 5
     """Policy steps between obstacle recycling / streaming passes."""
+    dynamic_slots: int | None = None
+    """Movable mode: free bodies P per env, holding the obstacles within reach of the legs (the
+    others are static geoms); default :attr:`required_dynamic_slots`."""
+    reach_margin: float = DEFAULT_REACH_MARGIN
+    """Movable mode: an obstacle closer to a lower leg than the foot radius, plus the leg's travel
+    until the next pass predicted from its speed (``|v| · 20 ms``), plus this becomes a free body
+    (m). It covers what the prediction misses (the legs' acceleration within a step)."""
+    release_margin: float = 0.02
+    """Movable mode: a free body goes back to a static geom once it is farther than the reach plus
+    this from every leg, and at rest (m)."""
+    separate_obstacles: bool | None = None
+    """Layouts without overlapping boxes (overlaps redrawn); default True in movable mode (free
+    bodies cannot start inside each other), False otherwise (the published static layouts)."""
     track: TrackConfig = TrackConfig()
     """Evaluation-track geometry (used when ``layout == "track"``)."""
     init_yaw_range: float = math.pi
@@ -168,6 +202,20 @@ class EnvConfig:
                f"{self.layout_radius} m is too small: recycled obstacles would show in the map window; "
                f"need >= {min_radius:.3f} m (window circumradius + largest half-diagonal + 5 cm)")
         _check(self.recycle_interval >= 1, "recycle_interval", "must be >= 1")
+        _check(self.reach_margin >= 0, "reach_margin", f"must be >= 0 m, got {self.reach_margin}")
+        _check(self.release_margin >= 0, "release_margin", f"must be >= 0 m, got {self.release_margin}")
+        if self.dynamic_slots is not None:
+            _check(isinstance(self.dynamic_slots, int) and self.dynamic_slots >= 0, "dynamic_slots",
+                   f"must be an int >= 0, got {self.dynamic_slots!r}")
+            if self.obstacle_mode == "movable":
+                need = self.required_dynamic_slots
+                _check(self.dynamic_slots >= need, "dynamic_slots",
+                       f"P = {self.dynamic_slots} free bodies are too few for density {self.pool_density} /m²: "
+                       f"the legs reach up to {need} obstacles at once (need >= {need}, "
+                       f"benchmarks/movable_reach.py)")
+            else:
+                _check(self.dynamic_slots == 0, "dynamic_slots",
+                       f"free bodies exist only in movable mode (obstacle_mode={self.obstacle_mode!r})")
         _check(self.max_tilt > 0, "max_tilt", "must be > 0")
         _check(self.clip_actions > 0, "clip_actions", "must be > 0")
         need = self.required_obstacles
@@ -201,6 +249,32 @@ class EnvConfig:
         if self.layout == "disk":
             return math.ceil(mean)  # the disk layout places exactly round(ρ·A) obstacles
         return math.ceil(mean + 4.0 * math.sqrt(mean) + 1)
+
+    @property
+    def physical_obstacles(self) -> bool:
+        """Whether the robot can touch the obstacles (``rigid`` or ``movable``)."""
+        return self.obstacle_mode in PHYSICAL_MODES
+
+    @property
+    def separate(self) -> bool:
+        """Whether layouts are drawn without overlapping boxes (:attr:`separate_obstacles`)."""
+        if self.separate_obstacles is None:
+            return self.obstacle_mode == "movable"
+        return bool(self.separate_obstacles)
+
+    @property
+    def required_dynamic_slots(self) -> int:
+        """Free bodies needed at ``pool_density`` (0 outside movable mode): :func:`dynamic_slots_for`."""
+        if self.obstacle_mode != "movable" or self.pool_density == 0:
+            return 0
+        return dynamic_slots_for(self.pool_density)
+
+    @property
+    def num_dynamic(self) -> int:
+        """P, the free-body slots per env."""
+        if self.obstacle_mode != "movable":
+            return 0
+        return self.required_dynamic_slots if self.dynamic_slots is None else self.dynamic_slots
 
     @property
     def num_obstacles(self) -> int:

@@ -21,8 +21,9 @@ key                         shape              meaning
 ``joint_target``            [N, 12]            PD target of the applied action (rad)
 ``foot_pos``/``foot_vel``   [N, 4, 3]          foot sphere centres, world (m, m/s)
 ``foot_contact``            [N, 4] bool        foot on the floor at the end of the step
-``foot_obstacle_contact``   [N, 4] bool        rigid: a MuJoCo contact with an obstacle during the
-                                               step; virtual: the foot sphere overlaps a box
+``foot_obstacle_contact``   [N, 4] bool        rigid, movable: a MuJoCo contact with an obstacle
+                                               during the step; virtual: the foot sphere overlaps
+                                               a box
 ``body_contact``            [N, 13] bool       trunk, then hip/thigh/calf of each leg touched
                                                anything during the step (``robot.BODY_CONTACT_PARTS``)
 ``obstacle_*``              [N, K(, 4)]        the obstacle list: ``aabb`` world (x_min, y_min,
@@ -34,6 +35,13 @@ key                         shape              meaning
 
 Episodes end (``terminated``) on trunk contact, roll or pitch beyond ``max_tilt`` or a base below
 ``min_base_height``, and are ``truncated`` after ``episode_length_s``.
+
+Movable obstacles (``obstacle_mode="movable"``, :mod:`semloco.envs.movable`): after every step the
+obstacles within reach of the legs are handed to the env's pool of free bodies and those that
+left it, at rest, go back to static geoms where they lie. ``obstacle_*`` always describe where the
+obstacles are now: a pushed box's AABB moves, a tipped or turned one reports the footprint and
+height of its rotated extents. :meth:`Go2Env.scene_harm` measures how much each env's scene was
+disturbed since its reset.
 
 Example:
     >>> from semloco.envs import Go2Env, EnvConfig
@@ -55,14 +63,26 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from semloco import keys, robot
-from semloco.envs.catalogue import SEMANTIC_CLASSES, class_table
+from semloco.envs.catalogue import SEMANTIC_CLASSES, class_table, semantic_class_physics
 from semloco.envs.config import DomainRandomization, EnvConfig
 from semloco.envs.layout import (Obstacles, recycle_disk, sample_disk_layout, sample_track_layout,
                                  stream_slots)
+from semloco.envs.movable import (box_aabb, box_box_distance, box_extents, leg_box_distance, plan_swaps,
+                                  tipped)
 from semloco.envs.sim import BatchedSim
 from semloco.geometry import projected_gravity, quat_rotate_inverse, quat_to_rpy, yaw_to_quat
 
 __all__ = ["Go2Env", "EnvConfig", "DomainRandomization"]
+
+REST_SPEED = 0.02
+"""A free box slower than this (m/s) ..."""
+REST_SPIN = 0.5
+"""... and turning slower than this (rad/s) is at rest: it may go back to a static geom."""
+PUSH_MARGIN = 0.01
+"""A static box closer to a moving free box than that box's travel until the next pass plus this
+(m) becomes a free body too (kicked boxes push boxes)."""
+DISPLACED = 0.01
+"""A box whose centre moved farther than this since its placement is displaced (m)."""
 
 
 class Go2Env(EnvBase):
@@ -75,8 +95,10 @@ class Go2Env(EnvBase):
         n, k = config.num_envs, config.num_obstacles
         super().__init__(device=config.device, batch_size=torch.Size([n]))
         self.num_envs, self.num_obstacles = n, k
-        self.sim = BatchedSim(n, k, rigid=config.obstacle_mode == "rigid", nthread=config.nthread,
-                              decimation=robot.DECIMATION)
+        self.movable = config.obstacle_mode == "movable"
+        self.num_dynamic = config.num_dynamic
+        self.sim = BatchedSim(n, k, rigid=config.physical_obstacles, nthread=config.nthread,
+                              decimation=robot.DECIMATION, dynamic_slots=self.num_dynamic)
         self._gen = torch.Generator()
         self._gen.manual_seed(config.seed)
         self._table = class_table(config.obstacle_classes)
@@ -102,6 +124,16 @@ class Go2Env(EnvBase):
             keys.FOOT_OBSTACLE_CONTACT: torch.zeros(n, 4, dtype=torch.bool),
             keys.BODY_CONTACT: torch.zeros(n, len(robot.BODY_CONTACT_PARTS), dtype=torch.bool),
         }
+        # Movable mode: the pose of every obstacle of the layout ("records": the K slots on the disk,
+        # the whole track layout on the track), the free body holding each slot, and counters.
+        self._physics = semantic_class_physics()
+        self._dyn_slot = torch.full((n, self.num_dynamic), -1, dtype=torch.long)
+        self._rec: dict[str, torch.Tensor] | None = None
+        self._slot_bottom = torch.zeros(n, k)
+        self.dynamic_overflow = torch.zeros(n, dtype=torch.long)
+        """Movable mode: obstacles found within reach with no free body left, summed over passes."""
+        self.static_contact_steps = torch.zeros(n, dtype=torch.long)
+        """Movable mode: steps on which the robot touched an obstacle that was a static geom."""
         self._make_specs()
 
     # ------------------------------------------------------------------ public helpers
@@ -147,12 +179,44 @@ class Go2Env(EnvBase):
                         ("cost", obstacles.cost)):
             if not torch.isfinite(t).all():
                 raise ValueError(f"obstacles.{name}: non-finite values")
+        if self.movable and self.config.layout == "track":
+            raise ValueError("set_obstacles: a movable track env streams its own layout; use the disk layout")
+        if self.movable:
+            self._release_all(env_mask)
         self.obstacles.assign_envs(env_mask, obstacles)
+        if self.movable:
+            self._place_records(env_mask, torch.ones(m, self.num_obstacles, dtype=torch.bool), obstacles)
+            self._slot_geometry(env_mask)
         self._write_obstacles(env_mask.nonzero().squeeze(1))
+
+    def scene_harm(self, threshold: float = DISPLACED) -> dict[str, torch.Tensor]:
+        """How much each env's scene was disturbed since its reset, ``[N]`` each.
+
+        ``displaced``: obstacles whose centre moved more than ``threshold`` (m); ``displacement``:
+        the sum of those centres' displacements (m); ``displaced_fragility``: the sum of their
+        fragilities φ; ``tipped``: obstacles no longer on the face they were placed on
+        (:func:`semloco.envs.movable.tipped`). Counted over the whole layout (the track's, or the
+        disk's obstacles now in the pool); zero unless the obstacles are movable.
+        """
+        n = self.num_envs
+        if not self.movable or self._rec is None:
+            z = torch.zeros(n)
+            return {"displaced": z.long(), "displacement": z, "displaced_fragility": z.clone(), "tipped": z.long()}
+        rec = self._rec
+        valid, cost = self._record_valid(), self._record_cost()
+        moved = (rec["pos"] - rec["pos0"]).norm(dim=-1)
+        disp = valid & (moved > threshold)
+        return {
+            "displaced": disp.sum(1),
+            "displacement": torch.where(disp, moved, torch.zeros_like(moved)).sum(1),
+            "displaced_fragility": torch.where(disp, cost, torch.zeros_like(cost)).sum(1),
+            "tipped": (valid & tipped(rec["quat"])).sum(1),
+        }
 
     # ------------------------------------------------------------------ full state (resume)
     _STATE_TENSORS = ("density", "layout_index", "_slot_index", "stream_overflow", "_step_count",
-                      "_latency", "_last_recycle_xy")
+                      "_latency", "_last_recycle_xy", "_dyn_slot", "_slot_bottom", "dynamic_overflow",
+                      "static_contact_steps")
 
     def state_dict_full(self) -> dict:
         """Everything that evolves: physics state, obstacles, per-env model edits, counters and the
@@ -183,6 +247,8 @@ class Go2Env(EnvBase):
         if self._track is not None:
             out["track"] = {f: getattr(self._track, f).clone() for f in _OBSTACLE_FIELDS}
             out["track_key"] = [list(k) if k is not None else [] for k in self._track_key]
+        if self._rec is not None:
+            out["records"] = {name: t.clone() for name, t in self._rec.items()}
         return out
 
     def load_state_dict_full(self, state: dict) -> None:
@@ -203,6 +269,8 @@ class Go2Env(EnvBase):
             self._track_key = [tuple(k) if k else None for k in state["track_key"]]
         for k, v in state["contacts"].items():
             self._last_contacts[k] = v.clone() if v.numel() else None
+        if "records" in state:
+            self._rec = {name: t.clone() for name, t in state["records"].items()}
         phys = state["physics"]
         fb, bb, act = sim.floor_geom, sim.base_body, sim.actuator_ids
         for i, m in enumerate(sim.models):
@@ -213,6 +281,11 @@ class Go2Env(EnvBase):
             m.actuator_biasprm[act, :3] = phys["bias"][i].numpy()
             m.actuator_forcerange[act] = phys["force"][i].numpy()
         self._write_obstacles(torch.arange(self.num_envs))
+        if self.movable:  # the free bodies' poses came back with the state, their model parameters did not
+            self.sim.park(*(t.numpy() for t in (self._dyn_slot < 0).nonzero(as_tuple=True)))
+            sim.state[:] = state["sim_state"].numpy()
+            nn, pp = (self._dyn_slot >= 0).nonzero(as_tuple=True)
+            self._activate(nn, pp, self._dyn_slot[nn, pp], keep_state=True)
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -283,12 +356,17 @@ class Go2Env(EnvBase):
         start_pose = torch.stack([state[:, qs], state[:, qs + 1], yaw], -1).float()
         # Obstacles.
         if cfg.obstacle_mode != "none" and self.num_obstacles > 0:
+            if self.movable:
+                self._release_all(mask)
             if track:
                 self._reset_track(mask, ids, start_pose)
             else:
                 fresh = sample_disk_layout(start_pose, self.density[mask], self.num_obstacles,
-                                           cfg.layout_radius, self._table, g)
+                                           cfg.layout_radius, self._table, g, separate=cfg.separate)
                 self.obstacles.assign_envs(mask, fresh)
+                if self.movable:
+                    self._place_records(mask, torch.ones_like(fresh.valid), fresh)
+                    self._slot_geometry(mask)
             self._write_obstacles(ids)
         self._last_recycle_xy[mask] = start_pose[:, :2]
         self.sim.forward(ids.numpy())
@@ -307,23 +385,29 @@ class Go2Env(EnvBase):
             if self._track_key[i] != key:
                 lay = sample_track_layout(key[0], key[1], length=tc.length, width=tc.width,
                                           layout_seed=tc.layout_seed, start_clearance=tc.start_clearance,
-                                          table=self._table)
+                                          table=self._table, separate=cfg.separate)
                 one = torch.zeros(self.num_envs, dtype=torch.bool)
                 one[i] = True
                 self._track.assign_envs(one, _pad(lay, cap))
                 self._track_key[i] = key
         self._slot_index[mask] = -1
+        if self.movable:  # every obstacle back where the layout put it
+            self._place_records(mask, torch.ones_like(self._track.valid[mask]), self._track.index_envs(mask))
         self._stream(mask, start_pose[:, :2])
 
     def _stream(self, mask: torch.Tensor, robot_xy: torch.Tensor) -> torch.Tensor:
         """Refresh the slots of envs ``mask`` from their track layout; returns the changed mask."""
         tr = self._track
-        new_index, overflow = stream_slots(self._slot_index[mask], tr.xy[mask], tr.valid[mask], robot_xy,
-                                           self.config.layout_radius)
+        layout_xy = self._rec["pos"][mask][..., :2] if self.movable else tr.xy[mask]
+        pinned = self._held()[mask] if self.movable else None
+        new_index, overflow = stream_slots(self._slot_index[mask], layout_xy, tr.valid[mask], robot_xy,
+                                           self.config.layout_radius, pinned=pinned)
         changed = (new_index != self._slot_index[mask]).any(dim=1)
         self._slot_index[mask] = new_index
         self.stream_overflow[mask] += overflow
         self.obstacles.assign_envs(mask, tr.index_envs(mask).gather(new_index))
+        if self.movable:
+            self._slot_geometry(mask)
         full = torch.zeros(self.num_envs, dtype=torch.bool)
         full[mask.nonzero().squeeze(1)[changed]] = True
         return full
@@ -342,9 +426,164 @@ class Go2Env(EnvBase):
         if len(ids) == 0:
             return
         o = self.obstacles
-        sel = lambda t: t[ids].numpy().astype(np.float64)
+        sel = lambda t: t[ids].numpy().astype(np.float64)  # noqa: E731
+        if self.movable:
+            pos, quat, size = self._slot_records(ids)
+            visible = o.valid[ids] & ~self._held()[ids]
+            self.sim.write_boxes(ids.numpy(), *(t.numpy().astype(np.float64) for t in (pos, quat, size)),
+                                 sel(o.cost), visible.numpy())
+            return
         self.sim.write_obstacles(ids.numpy(), sel(o.xy), sel(o.half), sel(o.height), sel(o.cost),
                                  o.valid[ids].numpy())
+
+    # ------------------------------------------------------------------ movable obstacles
+    def _rec_index(self) -> torch.Tensor:
+        """``[N, K]`` record of each slot (its track-layout index; the slot itself on the disk)."""
+        if self.config.layout == "track":
+            return self._slot_index
+        return torch.arange(self.num_obstacles).expand(self.num_envs, -1)
+
+    def _record_valid(self) -> torch.Tensor:
+        return self._track.valid if self.config.layout == "track" else self.obstacles.valid
+
+    def _record_cost(self) -> torch.Tensor:
+        return self._track.cost if self.config.layout == "track" else self.obstacles.cost
+
+    def _held(self) -> torch.Tensor:
+        """``[N, K]`` bool: the slot's obstacle is a free body now."""
+        held = torch.zeros(self.num_envs, self.num_obstacles, dtype=torch.long)
+        held.scatter_add_(1, self._dyn_slot.clamp_min(0), (self._dyn_slot >= 0).long())
+        return held > 0
+
+    def _place_records(self, mask: torch.Tensor, rows: torch.Tensor, o: Obstacles) -> None:
+        """Records ``rows [m, R]`` of envs ``mask`` take the upright, freshly placed boxes of ``o``."""
+        n, r = self.num_envs, o.valid.shape[1]
+        if self._rec is None or self._rec["pos"].shape[1] != r:
+            self._rec = {"pos": torch.zeros(n, r, 3), "quat": torch.zeros(n, r, 4), "size": torch.zeros(n, r, 3),
+                         "pos0": torch.zeros(n, r, 3)}
+            self._rec["quat"][..., 0] = 1.0
+        hz = 0.5 * o.height[..., None]
+        fresh = {"pos": torch.cat([o.xy, hz], -1), "size": torch.cat([o.half, hz], -1)}
+        fresh["pos0"] = fresh["pos"]
+        fresh["quat"] = torch.zeros(o.xy.shape[:-1] + (4,))
+        fresh["quat"][..., 0] = 1.0
+        for name, t in fresh.items():
+            cur = self._rec[name][mask]
+            self._rec[name][mask] = torch.where(rows[..., None], t, cur)
+
+    def _slot_records(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pose and size ``[m, K, ...]`` of the obstacle in each slot of envs ``ids``."""
+        ri = self._rec_index()[ids].clamp_min(0)
+        g = lambda t: torch.gather(t[ids], 1, ri[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
+        return g(self._rec["pos"]), g(self._rec["quat"]), g(self._rec["size"])
+
+    def _slot_geometry(self, mask: torch.Tensor) -> None:
+        """The reported footprint, height and bottom of the slots of envs ``mask``, from the records."""
+        ids = mask.nonzero().squeeze(1)
+        pos, quat, size = self._slot_records(ids)
+        xy, half, height = box_aabb(pos, quat, size)
+        bottom = pos[..., 2] - box_extents(quat, size)[..., 2]
+        o, valid = self.obstacles, self.obstacles.valid[ids]
+        keep = lambda new, cur: torch.where(valid.reshape(valid.shape + (1,) * (new.dim() - 2)), new, cur)  # noqa
+        o.xy[ids], o.half[ids] = keep(xy, o.xy[ids]), keep(half, o.half[ids])
+        o.height[ids] = keep(height, o.height[ids])
+        self._slot_bottom[ids] = torch.where(valid, bottom, torch.zeros_like(bottom))
+
+    def _release_all(self, mask: torch.Tensor) -> None:
+        """Park every free body of envs ``mask`` (their boxes are about to be replaced)."""
+        sub = self._dyn_slot.clone()
+        sub[~mask] = -1
+        nn, pp = (sub >= 0).nonzero(as_tuple=True)
+        self.sim.park(nn.numpy(), pp.numpy())
+        self._dyn_slot[mask] = -1
+
+    def _activate(self, nn: torch.Tensor, pp: torch.Tensor, kk: torch.Tensor, keep_state: bool = False) -> None:
+        """Free body ``pp[e]`` of env ``nn[e]`` takes the obstacle of slot ``kk[e]``, at its recorded pose."""
+        if len(nn) == 0:
+            return
+        rr = self._rec_index()[nn, kk]
+        size = self._rec["size"][nn, rr].double()
+        label = self.obstacles.label[nn, kk]
+        mass = self._physics["bulk_density"][label] * 8.0 * size.prod(-1)
+        pos = None if keep_state else self._rec["pos"][nn, rr].double().numpy()
+        quat = None if keep_state else self._rec["quat"][nn, rr].double().numpy()
+        self.sim.activate(nn.numpy(), pp.numpy(), size.numpy(), mass.numpy(),
+                          self._physics["friction"][label].numpy(), self.obstacles.cost[nn, kk].double().numpy(),
+                          pos, quat)
+
+    def _sync_dynamic(self) -> None:
+        """Copy the free bodies' poses into their records and slots."""
+        nn, pp = (self._dyn_slot >= 0).nonzero(as_tuple=True)
+        if len(nn) == 0:
+            return
+        kk = self._dyn_slot[nn, pp]
+        qpos, _ = self.sim.dynamic_pose()
+        q = torch.from_numpy(qpos[nn.numpy(), pp.numpy()]).float()
+        pos, quat = q[:, :3], q[:, 3:] / q[:, 3:].norm(dim=-1, keepdim=True)
+        rr = self._rec_index()[nn, kk]
+        self._rec["pos"][nn, rr] = pos
+        self._rec["quat"][nn, rr] = quat
+        size = self._rec["size"][nn, rr]
+        xy, half, height = box_aabb(pos, quat, size)
+        o = self.obstacles
+        # A box pressed under a foot can dip into the floor for a step (soft contacts); what the
+        # planner and the maps are told never has its top below the floor.
+        o.xy[nn, kk], o.half[nn, kk], o.height[nn, kk] = xy, half, height.clamp_min(0.0)
+        self._slot_bottom[nn, kk] = pos[:, 2] - box_extents(quat, size)[:, 2]
+
+    def _swap(self, sensors: np.ndarray) -> None:
+        """One pass of the pool: obstacles within reach become free bodies, free bodies out of reach
+        and at rest go back to static geoms where they lie."""
+        cfg, s, n, o = self.config, self.sim.sensors, self.num_envs, self.obstacles
+        last = sensors[:, -1]
+        foot = torch.from_numpy(last[:, s.foot_pos]).float().reshape(n, 4, 3)
+        knee = torch.from_numpy(last[:, s.knee_pos]).float().reshape(n, 4, 3)
+        # How far each leg may travel before the next pass, from its speed now.
+        speed = torch.maximum(torch.from_numpy(last[:, s.foot_vel]).float().reshape(n, 4, 3).norm(dim=-1),
+                              torch.from_numpy(last[:, s.knee_vel]).float().reshape(n, 4, 3).norm(dim=-1))
+        reach = robot.FOOT_RADIUS + cfg.reach_margin
+        release = reach + cfg.release_margin
+        aabb = o.aabb
+        dist = leg_box_distance(foot, knee, aabb, self._slot_bottom, o.height, o.valid, upto=release,
+                                leg_margin=speed * robot.POLICY_DT)
+        _, qvel = self.sim.dynamic_pose()
+        v = torch.from_numpy(qvel).float()
+        held = self._dyn_slot >= 0
+        lin, spin = v[..., :3].norm(dim=-1), v[..., 3:].norm(dim=-1)
+        at_rest = (lin < REST_SPEED) & (spin < REST_SPIN)
+        moving = held & ~at_rest
+        if moving.any():  # a box on the move pushes the boxes it reaches before the next pass
+            mn, mp = moving.nonzero(as_tuple=True)
+            mk = self._dyn_slot[mn, mp]
+            size = self._rec["size"][mn, self._rec_index()[mn, mk]]
+            travel = (lin[mn, mp] + spin[mn, mp] * size.norm(dim=-1)) * robot.POLICY_DT     # [E]
+            gap = box_box_distance(aabb[mn, mk][:, None, :], aabb[mn])[:, 0]                  # [E, K]
+            gap = gap - travel[:, None] - PUSH_MARGIN + reach  # within reach: gap < travel + margin
+            push = torch.full_like(dist, math.inf).scatter_reduce_(
+                0, mn[:, None].expand_as(gap), gap, "amin", include_self=True)
+            dist = torch.minimum(dist, torch.where(o.valid, push, torch.full_like(push, math.inf)))
+        new, _, overflow = plan_swaps(self._dyn_slot, dist, at_rest, reach, release)
+        self.dynamic_overflow += overflow
+        old = self._dyn_slot
+        change = new != old
+        if not change.any():
+            return
+        # Boxes leaving the pool become static geoms at their pose; boxes entering it leave theirs.
+        out_n, out_p = (change & (old >= 0)).nonzero(as_tuple=True)
+        in_n, in_p = (change & (new >= 0)).nonzero(as_tuple=True)
+        out_k, in_k = old[out_n, out_p], new[in_n, in_p]
+        self._dyn_slot = new
+        if len(out_n):
+            rr = self._rec_index()[out_n, out_k]
+            f = lambda name: self._rec[name][out_n, rr].double().numpy()  # noqa: E731
+            self.sim.write_box(out_n.numpy(), out_k.numpy(), f("pos"), f("quat"), f("size"),
+                               o.cost[out_n, out_k].double().numpy(), np.ones(len(out_n), dtype=bool))
+            gone = new[out_n, out_p] < 0
+            self.sim.park(out_n[gone].numpy(), out_p[gone].numpy())
+        if len(in_n):
+            none = np.zeros(len(in_n))
+            self.sim.write_box(in_n.numpy(), in_k.numpy(), none, none, none, none, np.zeros(len(in_n), dtype=bool))
+            self._activate(in_n, in_p, in_k)
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDict) -> TensorDict:
@@ -370,12 +609,19 @@ class Go2Env(EnvBase):
         self._step_count += 1
         contacts = self._contacts(sensors)
         self._last_contacts = contacts
+        if self.movable:
+            self._sync_dynamic()
+            s = self.sim.sensors
+            touched_static = ((sensors[:, :, s.robot_world] - sensors[:, :, s.robot_floor]) > 0.5).any(axis=(1, 2))
+            self.static_contact_steps += torch.from_numpy(touched_static)
         # Obstacles: recycle (disk) or stream (track) every few steps.
         if cfg.obstacle_mode != "none" and self.num_obstacles > 0:
             self._steps_since_refresh += 1
             if self._steps_since_refresh >= cfg.recycle_interval:
                 self._steps_since_refresh = 0
                 self._refresh_obstacles()
+            if self.movable and self.num_dynamic > 0:
+                self._swap(sensors)
         return self._observe(contacts=contacts)
 
     def _maybe_push(self) -> None:
@@ -398,16 +644,20 @@ class Go2Env(EnvBase):
             changed = self._stream(torch.ones(self.num_envs, dtype=torch.bool), xy)
         else:
             moved = xy - self._last_recycle_xy
-            self.obstacles, recycled = recycle_disk(self.obstacles, xy, moved, cfg.layout_radius,
-                                                    self._table, self._gen)
+            fresh, recycled = recycle_disk(self.obstacles, xy, moved, cfg.layout_radius, self._table, self._gen,
+                                           separate=cfg.separate, pinned=self._held() if self.movable else None)
+            self.obstacles = fresh
             changed = recycled.any(dim=1)
+            if self.movable and changed.any():  # recycled boxes are placed upright on the floor
+                self._place_records(changed, recycled[changed], fresh.index_envs(changed))
+                self._slot_bottom[recycled] = 0.0
         self._last_recycle_xy = xy
         self._write_obstacles(changed.nonzero().squeeze(1))
 
     def _contacts(self, sensors: np.ndarray) -> dict[str, torch.Tensor]:
         s = self.sim.sensors
-        if self.config.obstacle_mode == "rigid":
-            # Obstacles and floor are world geoms: contacts with anything but the floor are obstacles.
+        if self.config.physical_obstacles:
+            # Contacts with anything but the floor are obstacles (static world geoms or free boxes).
             touched = (sensors[:, :, s.foot_any] - sensors[:, :, s.foot_floor]) > 0.5
             foot_obstacle = torch.from_numpy(touched.any(axis=1))
         else:

@@ -31,6 +31,10 @@ START_KEEPOUT_HALF = (0.42, 0.26)
 """Half extents (heading frame, m) of the rectangle around a start pose kept free of obstacles:
 the Go2's trunk, head and feet at the stand pose with a few centimetres of margin."""
 
+RECYCLE_CANDIDATES = 6
+"""Candidate positions a recycled box of a separated layout gets per pass (the first is the one an
+overlapping layout would use)."""
+
 PARKED_Z = -5.0
 """Height at which empty slots are parked in the MuJoCo model (far below the floor)."""
 
@@ -125,7 +129,7 @@ def _overlaps_keepout(xy: torch.Tensor, half: torch.Tensor, start_pose: torch.Te
 
 def sample_disk_layout(start_pose: torch.Tensor, density: torch.Tensor, num_slots: int, radius: float,
                        table: dict[str, torch.Tensor], generator: torch.Generator,
-                       rejection_rounds: int = 16) -> Obstacles:
+                       rejection_rounds: int = 16, separate: bool = False) -> Obstacles:
     """A disk layout around each start pose.
 
     Args:
@@ -138,7 +142,10 @@ def sample_disk_layout(start_pose: torch.Tensor, density: torch.Tensor, num_slot
         generator: the env's generator.
 
     Obstacles are uniform over the disk; those that would touch the start keep-out rectangle are
-    redrawn (up to ``rejection_rounds`` times, then left empty).
+    redrawn (up to ``rejection_rounds`` times, then left empty). With ``separate`` (movable
+    obstacles, which must not start inside each other) boxes overlapping a lower-index box are then
+    redrawn too (:func:`semloco.envs.movable.separate_boxes`; those that find no room are left
+    empty).
     """
     n = start_pose.shape[0]
     count = torch.round(density * math.pi * radius**2).long().clamp(max=num_slots)
@@ -146,20 +153,37 @@ def sample_disk_layout(start_pose: torch.Tensor, density: torch.Tensor, num_slot
     shapes = sample_shapes((n, num_slots), table, generator)
     xy = torch.zeros(n, num_slots, 2)
     todo = valid.clone()
-    for _ in range(rejection_rounds):
+
+    def candidates():
         u = torch.rand(n, num_slots, 2, generator=generator)
         r = radius * torch.sqrt(u[..., 0])
         th = 2 * math.pi * u[..., 1]
-        cand = start_pose[:, None, :2] + torch.stack([r * torch.cos(th), r * torch.sin(th)], -1)
-        xy = torch.where(todo[..., None], cand, xy)
+        return start_pose[:, None, :2] + torch.stack([r * torch.cos(th), r * torch.sin(th)], -1)
+
+    for _ in range(rejection_rounds):
+        xy = torch.where(todo[..., None], candidates(), xy)
         todo = todo & _overlaps_keepout(xy, shapes["half"], start_pose)
         if not todo.any():
             break
-    return Obstacles(xy=xy, valid=valid & ~todo, **shapes)
+    valid = valid & ~todo
+    if separate:
+        from semloco.envs.movable import separate_boxes
+
+        def propose(index: torch.Tensor, m: int):
+            u = torch.rand(n, m, 2, generator=generator)
+            r, th = radius * torch.sqrt(u[..., 0]), 2 * math.pi * u[..., 1]
+            cand = start_pose[:, None, :2] + torch.stack([r * torch.cos(th), r * torch.sin(th)], -1)
+            h = shapes["half"][torch.arange(n), index][:, None, :].expand(-1, m, -1)
+            return cand, ~_overlaps_keepout(cand, h, start_pose)
+
+        xy, failed = separate_boxes(xy, shapes["half"], valid, valid, propose)
+        valid = valid & ~failed
+    return Obstacles(xy=xy, valid=valid, **shapes)
 
 
 def recycle_disk(obstacles: Obstacles, robot_xy: torch.Tensor, moved: torch.Tensor, radius: float,
-                 table: dict[str, torch.Tensor], generator: torch.Generator) -> tuple[Obstacles, torch.Tensor]:
+                 table: dict[str, torch.Tensor], generator: torch.Generator, *, separate: bool = False,
+                 pinned: torch.Tensor | None = None) -> tuple[Obstacles, torch.Tensor]:
     """Recycle obstacles the robot left behind into the crescent ahead of it.
 
     Args:
@@ -172,26 +196,79 @@ def recycle_disk(obstacles: Obstacles, robot_xy: torch.Tensor, moved: torch.Tens
     new class and size and a centre at distance ``R - u·|Δ|·cos θ`` in direction ``θ`` from the
     motion (``θ`` drawn with density ∝ cos θ: the shape of the crescent the disk swept), pushed
     out if needed so that it stays clear of the map window.
+
+    ``pinned [N, K]`` slots are never recycled (movable obstacles held as free bodies). With
+    ``separate`` a recycled box takes the first of :data:`RECYCLE_CANDIDATES` positions in the
+    crescent that overlaps no other box; one that finds none keeps its old obstacle, which the next
+    pass tries again.
     """
     n, k = obstacles.valid.shape
     dist = (obstacles.xy - robot_xy[:, None, :]).norm(dim=-1)
     out = obstacles.valid & (dist > radius)
+    if pinned is not None:
+        out &= ~pinned
     if not out.any():
         return obstacles, out
     step = moved.norm(dim=-1, keepdim=True)  # [N, 1]
     heading = torch.atan2(moved[:, 1], moved[:, 0])[:, None]
-    u = torch.rand(n, k, 3, generator=generator)
-    rel = torch.asin(2 * u[..., 0] - 1)  # density ∝ cos(rel) on (-π/2, π/2)
     # A robot that has not moved (it was pushed, or turned) refills uniformly around the rim.
     still = step < 1e-4
-    theta = torch.where(still, 2 * math.pi * u[..., 0], heading + rel)
-    depth = torch.where(still, torch.zeros_like(rel), u[..., 1] * step * torch.cos(rel))
+
+    def crescent(u: torch.Tensor, half: torch.Tensor, env: torch.Tensor | None = None) -> torch.Tensor:
+        """Centres ``[N, K, 2]`` from ``u [N, K, 2+]`` (or ``[E, M, 2]`` for the envs ``env [E]``)."""
+        at = (lambda t: t) if env is None else (lambda t: t[env])  # noqa: E731
+        rel = torch.asin(2 * u[..., 0] - 1)  # density ∝ cos(rel) on (-π/2, π/2)
+        theta = torch.where(at(still), 2 * math.pi * u[..., 0], at(heading) + rel)
+        depth = torch.where(at(still), torch.zeros_like(rel), u[..., 1] * at(step) * torch.cos(rel))
+        clear = MAP_WINDOW_RADIUS + half.norm(dim=-1) + 0.01
+        r = torch.maximum(radius - depth, clear)
+        return at(robot_xy)[:, None, :] + torch.stack([r * torch.cos(theta), r * torch.sin(theta)], -1)
+
+    u = torch.rand(n, k, 3, generator=generator)
     shapes = sample_shapes((n, k), table, generator)
-    clear = MAP_WINDOW_RADIUS + shapes["half"].norm(dim=-1) + 0.01
-    r = torch.maximum(radius - depth, clear)
-    xy = robot_xy[:, None, :] + torch.stack([r * torch.cos(theta), r * torch.sin(theta)], -1)
+    xy = crescent(u, shapes["half"])
     fresh = Obstacles(xy=xy, valid=torch.ones_like(out), **shapes)
-    return obstacles.where(out, fresh), out
+    merged = obstacles.where(out, fresh)
+    if separate:
+        from semloco.envs.movable import SEPARATION_GAP, _overlaps
+
+        # One round of candidates for every recycled box, tested against the boxes that stay near
+        # the rim (nothing else can reach the crescent) and against the recycled boxes placed before
+        # it; a box with no clear candidate keeps its old obstacle until the next pass.
+        en, ek = out.nonzero(as_tuple=True)                                            # E recycled boxes
+        half_e = merged.half[en, ek]
+        reach = float(step.max()) + 2.0 * float(0.5 * torch.hypot(table["length"][:, 1], table["width"][:, 1]).max())
+        rel = obstacles.xy - robot_xy[:, None, :]
+        ahead = (rel * torch.cat([torch.cos(heading), torch.sin(heading)], -1)[:, None, :]).sum(-1)
+        rim = obstacles.valid & ~out & (rel.norm(dim=-1) > radius - reach - SEPARATION_GAP)
+        rim &= (ahead > -reach) | still  # the crescent lies ahead of the robot
+        c = max(1, int(rim.sum(1).max()))
+        fix = torch.argsort((~rim).to(torch.int8), dim=1, stable=True)[:, :c]
+        g2 = lambda t, i: torch.gather(t, 1, i[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
+        fix_ok, fix_xy, fix_half = torch.gather(rim, 1, fix)[en], g2(obstacles.xy, fix)[en], g2(obstacles.half, fix)[en]
+        cands = RECYCLE_CANDIDATES
+        extra = crescent(torch.rand(len(en), cands - 1, 2, generator=generator),
+                         half_e[:, None, :].expand(-1, cands - 1, -1), en)
+        cand = torch.cat([merged.xy[en, ek][:, None, :], extra], 1)                   # [E, M, 2]
+        hit = _overlaps(cand, half_e[:, None, :].expand(-1, cands, -1), fix_xy, fix_half, SEPARATION_GAP)
+        clear = ~(hit & fix_ok[:, None, :]).any(-1)                                    # [E, M]
+        first = torch.argmax(clear.to(torch.int8), dim=-1)
+        found = clear.any(-1)
+        chosen = cand[torch.arange(len(en)), first]
+        # Recycled boxes of one pass must not overlap each other either (the one in the lower slot
+        # stays): compare them within each env, padded to the largest count.
+        count = out.sum(1)
+        row = torch.arange(len(en)) - (torch.cumsum(count, 0) - count)[en]            # rank within its env
+        m = int(count.max())
+        pad = lambda t, fill: torch.full((n, m) + t.shape[1:], fill, dtype=t.dtype).index_put((en, row), t)  # noqa
+        p_xy, p_half, p_found = pad(chosen, 0.0), pad(half_e, 0.0), pad(found, False)
+        pair = _overlaps(p_xy, p_half, p_xy, p_half, SEPARATION_GAP) & p_found[:, None, :]
+        pair &= torch.arange(m)[None, :, None] > torch.arange(m)[None, None, :]
+        found &= ~pair.any(-1)[en, row]
+        merged.xy = merged.xy.index_put((en, ek), torch.where(found[:, None], chosen, merged.xy[en, ek]))
+        out = out.index_put((en, ek), found)
+        merged = obstacles.where(out, merged)
+    return merged, out
 
 
 def track_layout_seed(layout_seed: int, density: float, index: int) -> int:
@@ -201,12 +278,17 @@ def track_layout_seed(layout_seed: int, density: float, index: int) -> int:
 
 
 def sample_track_layout(density: float, index: int, *, length: float, width: float, layout_seed: int,
-                        start_clearance: float, table: dict[str, torch.Tensor]) -> Obstacles:
+                        start_clearance: float, table: dict[str, torch.Tensor], separate: bool = False) -> Obstacles:
     """Layout ``index`` of the evaluation track at ``density``, shape ``[1, L]``.
 
     ``L = round(density · length · width)`` obstacles with centres uniform over
     ``x ∈ [0, length], y ∈ [-width/2, width/2]``; none touches ``|x| < start_clearance`` around the
     start pose at the origin (those are redrawn). Depends only on its arguments.
+
+    ``separate`` (movable obstacles) then redraws, from a second seeded stream, the boxes that
+    overlap a lower-index box: every box that overlaps nothing keeps its place, so the layout is
+    the overlapping one with its overlaps resolved; boxes that find no room are left out (at
+    25 /m² a few percent, :func:`semloco.envs.movable.separate_boxes`).
     """
     g = torch.Generator().manual_seed(track_layout_seed(layout_seed, density, index))
     count = int(round(density * length * width))
@@ -220,11 +302,25 @@ def sample_track_layout(density: float, index: int, *, length: float, width: flo
         todo = todo & (xy[..., 0] - shapes["half"][..., 0] < start_clearance)  # x ≥ 0 always
         if not todo.any():
             break
-    return Obstacles(xy=xy, valid=~todo, **shapes)
+    valid = ~todo
+    if separate and count:
+        from semloco.envs.movable import separate_boxes
+
+        g2 = torch.Generator().manual_seed(track_layout_seed(layout_seed, density, index) ^ 0x5E9A)
+
+        def propose(index: torch.Tensor, m: int):
+            u = torch.rand(1, m, 2, generator=g2)
+            cand = torch.stack([u[..., 0] * length, (u[..., 1] - 0.5) * width], -1)
+            return cand, cand[..., 0] - shapes["half"][0, index, 0][:, None] >= start_clearance
+
+        xy, failed = separate_boxes(xy, shapes["half"], valid, valid, propose, candidates=32, rounds=8)
+        valid = valid & ~failed
+    return Obstacles(xy=xy, valid=valid, **shapes)
 
 
 def stream_slots(slot_index: torch.Tensor, layout_xy: torch.Tensor, layout_valid: torch.Tensor,
-                 robot_xy: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+                 robot_xy: torch.Tensor, radius: float, pinned: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Update which layout obstacles occupy the K slots: those with centre within ``radius``.
 
     Args:
@@ -235,12 +331,15 @@ def stream_slots(slot_index: torch.Tensor, layout_xy: torch.Tensor, layout_valid
 
     Returns the new ``slot_index`` and the number of in-range obstacles that found no free slot
     ``[N]`` (0 when K is large enough). Obstacles that stay in range keep their slot, so nothing
-    the robot can see ever jumps.
+    the robot can see ever jumps; ``pinned [N, K]`` slots (movable obstacles held as free bodies)
+    keep theirs wherever the obstacle is.
     """
     n, k = slot_index.shape
     inside = layout_valid & ((layout_xy - robot_xy[:, None, :]).norm(dim=-1) < radius)  # [N, L]
     held = slot_index >= 0
     held_inside = held & torch.gather(inside, 1, slot_index.clamp_min(0))
+    if pinned is not None:
+        held_inside |= held & pinned
     shown = _scatter_or(inside.shape, slot_index, held_inside)
     to_add = inside & ~shown
     free = ~held_inside
