@@ -74,6 +74,9 @@ def main(argv=None) -> Evaluation | None:
                    help="centre-line hold gain (1/s); 0 commands no lateral velocity")
     p.add_argument("--obstacle-mode", choices=EVAL_MODES, default=Protocol.obstacle_mode,
                    help="movable (default: rigid bodies the robot can push), rigid (static) or virtual")
+    p.add_argument("--separate-obstacles", action="store_true", default=None,
+                   help="move overlapping boxes apart (the default with movable obstacles; with rigid: "
+                        "static boxes on the movable layouts)")
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render one trial per policy (FILE_<policy>.mp4 when several policies)")
     p.add_argument("--video-density", type=float, default=None, help="density of the video (default: the first)")
@@ -101,7 +104,8 @@ def main(argv=None) -> Evaluation | None:
     try:
         protocol = Protocol(densities=tuple(a.densities), trials=a.trials, forward_speed=a.speed,
                             time_limit_s=a.time_limit, obstacle_mode=a.obstacle_mode, layout_seed=a.seed,
-                            heading_gain=a.heading_gain, lateral_gain=a.lateral_gain)
+                            heading_gain=a.heading_gain, lateral_gain=a.lateral_gain,
+                            separate_obstacles=a.separate_obstacles)
         policies = [load_policy(s) for s in a.policies]
         unique_names(policies)
     except ValueError as e:

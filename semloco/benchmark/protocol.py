@@ -56,6 +56,11 @@ class Protocol:
     dynamic_slots: int | None = None
     """Movable mode: free bodies per env (``EnvConfig.dynamic_slots``; None: the env's default for
     the density)."""
+    separate_obstacles: bool | None = None
+    """Layouts with their overlapping boxes moved apart (``EnvConfig.separate_obstacles``); None:
+    yes for movable obstacles (free bodies cannot start inside each other), no otherwise (the
+    layouts of the static tables). ``True`` with ``"rigid"`` gives static boxes on the movable
+    layouts, which tells what the layouts change apart from what pushing changes."""
     heading_gain: float = 0.5
     """Yaw-rate command per radian of heading error (1/s); 0 commands ω_z = 0."""
     max_yaw_rate: float = 0.5
@@ -101,6 +106,7 @@ class Protocol:
             track=TrackConfig(length=self.track_length, width=self.track_width, layout_seed=self.layout_seed),
             init_joint_noise=0.0, domain_randomization=DomainRandomization(),
             dynamic_slots=self.dynamic_slots if self.obstacle_mode == "movable" and density > 0 else None,
+            separate_obstacles=self.separate_obstacles,
         )
 
     def task(self, policy_task: TaskConfig, density: float, num_envs: int, nthread: int | None = None,

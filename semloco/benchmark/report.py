@@ -148,9 +148,11 @@ def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | N
         versions[str(d)] = this.pop(VERSIONS_KEY, None)
         if protocol is None:
             protocol = this
-        elif this != protocol:
+        else:
+            # a field missing from an older folder has its default, None (fields added later)
             diff = sorted(k for k in set(this) | set(protocol) if this.get(k) != protocol.get(k))
-            raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
+            if diff:
+                raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
         found = json.loads((d / "results.json").read_text())
         unknown = sorted(set(rename) - set(found))
         if unknown:

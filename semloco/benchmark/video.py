@@ -232,7 +232,8 @@ class TrialVideo:
         if key != self._layout_key:
             tc = cfg.track
             lay = sample_track_layout(key[0], key[1], length=tc.length, width=tc.width, layout_seed=tc.layout_seed,
-                                      start_clearance=tc.start_clearance, table=class_table(cfg.obstacle_classes))
+                                      start_clearance=tc.start_clearance, table=class_table(cfg.obstacle_classes),
+                                      separate=cfg.separate)
             v = lay.valid[0]
             self._layout = tuple(t[0][v].numpy() for t in (lay.xy, lay.half, lay.height, lay.cost))
             self._layout_key = key

@@ -188,6 +188,13 @@ class Go2Env(EnvBase):
             self._place_records(env_mask, torch.ones(m, self.num_obstacles, dtype=torch.bool), obstacles)
             self._slot_geometry(env_mask)
         self._write_obstacles(env_mask.nonzero().squeeze(1))
+        if self.movable and self.num_dynamic > 0:
+            self._swap(self.sim._sensor_out, env_mask)
+
+    def free_bodies(self) -> torch.Tensor:
+        """``[N, K]`` bool: the obstacle slots held by a free body now (movable mode; all False
+        otherwise). The others are static geoms."""
+        return self._held()
 
     def scene_harm(self, threshold: float = DISPLACED) -> dict[str, torch.Tensor]:
         """How much each env's scene was disturbed since its reset, ``[N]`` each.
@@ -263,7 +270,8 @@ class Go2Env(EnvBase):
         for f in _OBSTACLE_FIELDS:
             setattr(self.obstacles, f, state["obstacles"][f].clone())
         for name in self._STATE_TENSORS:
-            setattr(self, name, state[name].clone())
+            if name in state:  # states saved before movable obstacles lack the pool's tensors
+                setattr(self, name, state[name].clone())
         if "track" in state:
             self._track = Obstacles(**{f: state["track"][f].clone() for f in _OBSTACLE_FIELDS})
             self._track_key = [tuple(k) if k else None for k in state["track_key"]]
@@ -370,6 +378,8 @@ class Go2Env(EnvBase):
             self._write_obstacles(ids)
         self._last_recycle_xy[mask] = start_pose[:, :2]
         self.sim.forward(ids.numpy())
+        if self.movable and self.num_dynamic > 0:  # what the feet touch at the start is free already
+            self._swap(self.sim._sensor_out, mask)
         self._step_count[mask] = 0
         self._prev_action[ids.numpy()] = 0.0
         self._joint_target[ids.numpy()] = self._default.numpy()
@@ -531,9 +541,9 @@ class Go2Env(EnvBase):
         o.xy[nn, kk], o.half[nn, kk], o.height[nn, kk] = xy, half, height.clamp_min(0.0)
         self._slot_bottom[nn, kk] = pos[:, 2] - box_extents(quat, size)[:, 2]
 
-    def _swap(self, sensors: np.ndarray) -> None:
+    def _swap(self, sensors: np.ndarray, mask: torch.Tensor | None = None) -> None:
         """One pass of the pool: obstacles within reach become free bodies, free bodies out of reach
-        and at rest go back to static geoms where they lie."""
+        and at rest go back to static geoms where they lie (envs ``mask`` only, default all)."""
         cfg, s, n, o = self.config, self.sim.sensors, self.num_envs, self.obstacles
         last = sensors[:, -1]
         foot = torch.from_numpy(last[:, s.foot_pos]).float().reshape(n, 4, 3)
@@ -563,6 +573,9 @@ class Go2Env(EnvBase):
                 0, mn[:, None].expand_as(gap), gap, "amin", include_self=True)
             dist = torch.minimum(dist, torch.where(o.valid, push, torch.full_like(push, math.inf)))
         new, _, overflow = plan_swaps(self._dyn_slot, dist, at_rest, reach, release)
+        if mask is not None:
+            new = torch.where(mask[:, None], new, self._dyn_slot)
+            overflow = torch.where(mask, overflow, torch.zeros_like(overflow))
         self.dynamic_overflow += overflow
         old = self._dyn_slot
         change = new != old

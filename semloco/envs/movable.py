@@ -269,7 +269,8 @@ def separate_boxes(xy: torch.Tensor, half: torch.Tensor, valid: torch.Tensor, mo
 
     The movable boxes are placed one after the other in index order (batched over the rows): a box
     that overlaps no box placed before it (the fixed ones, then the movable ones of lower index)
-    keeps its centre; otherwise it takes its first candidate that overlaps none of them. Returns
+    keeps its centre; otherwise it takes its first candidate that overlaps no box at all (so the
+    boxes that were clear keep their places). Returns
     ``(xy, failed)``: the new centres, and ``[N, L]`` the movable boxes that found no room (left
     where they were; the caller drops or keeps them).
     """
@@ -296,7 +297,9 @@ def separate_boxes(xy: torch.Tensor, half: torch.Tensor, valid: torch.Tensor, mo
             es, js = e[sel], j[sel]
             cand, ok = cand[es], ok[es]
             h = half[es, js][:, None, :].expand(-1, candidates, -1)
-            hit = (_overlaps(cand, h, xy[es], half[es], gap) & placed[es][:, None, :]).any(-1)
+            # A new place must be clear of every box, placed or not: a box that was clear keeps its place.
+            others = valid[es] & (torch.arange(l)[None, :] != js[:, None])
+            hit = (_overlaps(cand, h, xy[es], half[es], gap) & others[:, None, :]).any(-1)
             free = ok & ~hit
             found = free.any(-1)
             first = torch.argmax(free.to(torch.int8), dim=-1)

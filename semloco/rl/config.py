@@ -28,7 +28,8 @@ class StageConfig:
 
     name: str
     obstacle_mode: str
-    """``"virtual"`` (stage 1) or ``"rigid"`` (stage 2)."""
+    """``"virtual"`` (stage 1), ``"movable"`` (stage 2: rigid bodies the robot can push) or
+    ``"rigid"`` (immovable static boxes)."""
     density: DensityConfig
     """Obstacle-density curriculum of the stage."""
     obstacle_classes: tuple[str, ...] = CLASS_NAMES
@@ -110,7 +111,7 @@ def _stages(minutes1: float, minutes2: float, steps1: int, steps2: int, converge
     return (
         StageConfig("virtual", "virtual", DensityConfig(start=2.0, maximum=15.0, levels=8),
                     STAGE1_CLASSES, steps1, minutes1, stop_when_converged=converge),
-        StageConfig("rigid", "rigid", DensityConfig(start=5.0, maximum=25.0, levels=9),
+        StageConfig("rigid", "movable", DensityConfig(start=5.0, maximum=25.0, levels=9),
                     CLASS_NAMES, steps2, minutes2),
     )
 
