@@ -549,8 +549,8 @@ class Go2Env(EnvBase):
         foot = torch.from_numpy(last[:, s.foot_pos]).float().reshape(n, 4, 3)
         knee = torch.from_numpy(last[:, s.knee_pos]).float().reshape(n, 4, 3)
         # How far each leg may travel before the next pass, from its speed now.
-        speed = torch.maximum(torch.from_numpy(last[:, s.foot_vel]).float().reshape(n, 4, 3).norm(dim=-1),
-                              torch.from_numpy(last[:, s.knee_vel]).float().reshape(n, 4, 3).norm(dim=-1))
+        norm = lambda cols: torch.linalg.vector_norm(torch.from_numpy(last[:, cols]).float().reshape(n, 4, 3), dim=-1)  # noqa
+        speed = torch.maximum(norm(s.foot_vel), norm(s.knee_vel))
         reach = robot.FOOT_RADIUS + cfg.reach_margin
         release = reach + cfg.release_margin
         aabb = o.aabb
@@ -559,14 +559,14 @@ class Go2Env(EnvBase):
         _, qvel = self.sim.dynamic_pose()
         v = torch.from_numpy(qvel).float()
         held = self._dyn_slot >= 0
-        lin, spin = v[..., :3].norm(dim=-1), v[..., 3:].norm(dim=-1)
+        lin, spin = torch.linalg.vector_norm(v[..., :3], dim=-1), torch.linalg.vector_norm(v[..., 3:], dim=-1)
         at_rest = (lin < REST_SPEED) & (spin < REST_SPIN)
         moving = held & ~at_rest
         if moving.any():  # a box on the move pushes the boxes it reaches before the next pass
             mn, mp = moving.nonzero(as_tuple=True)
             mk = self._dyn_slot[mn, mp]
             size = self._rec["size"][mn, self._rec_index()[mn, mk]]
-            travel = (lin[mn, mp] + spin[mn, mp] * size.norm(dim=-1)) * robot.POLICY_DT     # [E]
+            travel = (lin[mn, mp] + spin[mn, mp] * torch.linalg.vector_norm(size, dim=-1)) * robot.POLICY_DT
             gap = box_box_distance(aabb[mn, mk][:, None, :], aabb[mn])[:, 0]                  # [E, K]
             gap = gap - travel[:, None] - PUSH_MARGIN + reach  # within reach: gap < travel + margin
             push = torch.full_like(dist, math.inf).scatter_reduce_(

@@ -10,7 +10,8 @@ body), while every mocap body adds a body to every step's kinematics and collisi
 Movable obstacles (``obstacle_mode="movable"``) add a small pool of ``P`` free bodies, one box
 each, to the model. A pool slot holds one of the env's obstacles while it is within reach of the
 legs (its static geom is then parked) and is parked itself otherwise: no collisions (contype and
-conaffinity 0), gravity compensated, still. Its size, mass, inertia and friction are written into
+conaffinity 0), put back at rest far below the floor after every step (:meth:`BatchedSim.step`;
+gravity compensation would keep it still too, but costs a fifth of the physics rate). Its size, mass, inertia and friction are written into
 the env's model copy when it takes a box (:meth:`BatchedSim.activate`), its pose into the state.
 Collision bits: floor and static obstacles contype 1 / conaffinity 2, robot 2 / 1, active free
 boxes 4 / 7, so a free box touches the floor, the robot, the static obstacles and the other free
@@ -79,7 +80,6 @@ def build_model(num_obstacles: int, rigid: bool, dynamic_slots: int = 0) -> mujo
         b = spec.worldbody.add_body()
         b.name = f"{DYNAMIC_PREFIX}{p:02d}"
         b.pos = PARKED_QPOS[:3].tolist()
-        b.gravcomp = 1.0
         b.add_freejoint()
         g = b.add_geom()
         g.name = f"{DYNAMIC_PREFIX}{p:02d}_geom"
@@ -207,6 +207,8 @@ class BatchedSim:
         qadr = m.jnt_qposadr[m.body_jntadr[self.dyn_body]] if dynamic_slots else np.zeros(0, np.int64)
         self.dyn_qpos_cols = (self.qpos_slice.start + qadr[:, None] + np.arange(7)).astype(np.int64)  # [P, 7]
         self.dyn_qvel_cols = (self.qvel_slice.start + self.dyn_dof[:, None] + np.arange(6)).astype(np.int64)
+        self.parked = np.ones((num_envs, dynamic_slots), dtype=bool)
+        """``[N, P]`` dynamic slots holding no box."""
 
     # ------------------------------------------------------------------ state
     def home_state(self) -> np.ndarray:
@@ -240,6 +242,11 @@ class BatchedSim:
             initial_warmstart=None, state=self._state_out, sensordata=self._sensor_out, chunk_size=None,
         )
         self.state[:] = self._state_out[:, -1]
+        if self.dynamic_slots:  # parked free bodies fell a little: put them back at rest
+            park = self.parked[:, :, None]
+            q, v = self.state[:, self.dyn_qpos_cols], self.state[:, self.dyn_qvel_cols]
+            self.state[:, self.dyn_qpos_cols] = np.where(park, PARKED_QPOS, q)
+            self.state[:, self.dyn_qvel_cols] = np.where(park, 0.0, v)
         return self._state_out, self._sensor_out
 
     def forward(self, env_ids: np.ndarray) -> None:
@@ -331,6 +338,7 @@ class BatchedSim:
         inertia = mass[:, None] / 3.0 * np.stack([s2[:, 1] + s2[:, 2], s2[:, 0] + s2[:, 2], s2[:, 0] + s2[:, 1]], -1)
         rbound = np.linalg.norm(size, axis=-1)
         rgba = fragility_rgba(cost)
+        inv_rot = np.mean(1.0 / inertia, axis=-1)
         for e in range(len(env)):
             m = self.models[env[e]]
             b, g, d = self.dyn_body[slot[e]], self.dyn_geom[slot[e]], self.dyn_dof[slot[e]]
@@ -341,21 +349,23 @@ class BatchedSim:
             m.geom_rgba[g] = rgba[e]
             m.geom_contype[g] = m.body_contype[b] = DYNAMIC_CONTYPE
             m.geom_conaffinity[g] = m.body_conaffinity[b] = DYNAMIC_CONAFFINITY
-            m.body_gravcomp[b] = 0.0
             # Mass and the quantities MuJoCo derives from it at compile time (mj_setConst).
             m.body_mass[b] = m.body_subtreemass[b] = mass[e]
             m.body_inertia[b] = inertia[e]
-            m.body_invweight0[b] = (1.0 / mass[e], float(np.mean(1.0 / inertia[e])))
-            m.dof_M0[d:d + 6] = (mass[e], mass[e], mass[e], *inertia[e])
-            m.dof_invweight0[d:d + 6] = (1.0 / mass[e],) * 3 + (float(np.mean(1.0 / inertia[e])),) * 3
+            m.body_invweight0[b] = (1.0 / mass[e], inv_rot[e])
+            m.dof_M0[d:d + 3] = mass[e]
+            m.dof_M0[d + 3:d + 6] = inertia[e]
+            m.dof_invweight0[d:d + 3] = 1.0 / mass[e]
+            m.dof_invweight0[d + 3:d + 6] = inv_rot[e]
             m.dof_length[d + 3:d + 6] = rbound[e]
         if pos is not None:
             self.state[env[:, None], self.dyn_qpos_cols[slot]] = np.concatenate([pos, quat], -1)
             self.state[env[:, None], self.dyn_qvel_cols[slot]] = 0.0
+        self._unpark(env, slot)
 
     def park(self, env: np.ndarray, slot: np.ndarray) -> None:
-        """Dynamic slot ``slot[e]`` of env ``env[e]`` gives up its box: no collisions, no gravity, at
-        rest far below the floor."""
+        """Dynamic slot ``slot[e]`` of env ``env[e]`` gives up its box: no collisions, at rest far
+        below the floor."""
         if len(env) == 0:
             return
         for e in range(len(env)):
@@ -363,10 +373,13 @@ class BatchedSim:
             b, g = self.dyn_body[slot[e]], self.dyn_geom[slot[e]]
             m.geom_contype[g] = m.body_contype[b] = 0
             m.geom_conaffinity[g] = m.body_conaffinity[b] = 0
-            m.body_gravcomp[b] = 1.0
             m.geom_rgba[g, 3] = 0.0
         self.state[env[:, None], self.dyn_qpos_cols[slot]] = PARKED_QPOS
         self.state[env[:, None], self.dyn_qvel_cols[slot]] = 0.0
+        self.parked[env, slot] = True
+
+    def _unpark(self, env: np.ndarray, slot: np.ndarray) -> None:
+        self.parked[env, slot] = False
 
     def dynamic_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Free-joint pose ``[N, P, 7]`` (position, quaternion w x y z) and velocity ``[N, P, 6]``
