@@ -56,8 +56,9 @@ class _InterleavedBareEnv:
         self._last = time.perf_counter()
 
 
-def measure(policy_spec: str, density: float, trials: int, num_envs: int, nthread: int, time_limit: float) -> dict:
-    protocol = Protocol(densities=(density,), trials=trials, time_limit_s=time_limit)
+def measure(policy_spec: str, density: float, trials: int, num_envs: int, nthread: int, time_limit: float,
+            obstacle_mode: str = Protocol.obstacle_mode) -> dict:
+    protocol = Protocol(densities=(density,), trials=trials, time_limit_s=time_limit, obstacle_mode=obstacle_mode)
     policy = load_policy(policy_spec)
     n = min(num_envs, trials)
     env = make_eval_env(policy, protocol, density, n, nthread)
@@ -91,10 +92,11 @@ def main():
     p.add_argument("--time-limit", type=float, default=Protocol.time_limit_s)
     p.add_argument("--nthread", type=int, default=None, help="rollout threads (default: all cores)")
     p.add_argument("--json", type=str, default=None, help="also write the result to this file")
+    p.add_argument("--obstacle-mode", default=Protocol.obstacle_mode, help="movable (default), rigid or virtual")
     a = p.parse_args()
     nthread = a.nthread if a.nthread is not None else (os.cpu_count() or 1)
     print(f"machine: {machine()}; rollout threads {nthread}")
-    r = measure(a.policy, a.density, a.trials, a.num_envs, nthread, a.time_limit)
+    r = measure(a.policy, a.density, a.trials, a.num_envs, nthread, a.time_limit, a.obstacle_mode)
     print(f"{r['policy']}: {r['trials']} trials at rho = {r['density']:g} on {r['num_envs']} envs in {r['wall_s']:.1f} s")
     print(f"  trials/s             {r['trials_per_s']:10.2f}")
     print(f"  eval env steps/s     {r['eval_env_steps_per_s']:10.0f}   (busy {100 * r['busy_fraction']:.0f} % of env slots)")

@@ -38,7 +38,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--preset", default="cpu")
-    p.add_argument("--stage", type=int, default=0, help="0: virtual obstacles, 1: rigid")
+    p.add_argument("--stage", type=int, default=0, help="0: virtual obstacles, 1: movable (stage 2)")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--set", dest="overrides", action="append", default=[])

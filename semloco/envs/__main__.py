@@ -10,13 +10,14 @@ from tqdm import tqdm
 
 from semloco import keys
 from semloco.envs import EnvConfig, Go2Env
+from semloco.envs.config import OBSTACLE_MODES
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--mode", default="rigid", choices=["none", "virtual", "rigid"])
+    p.add_argument("--mode", default="movable", choices=list(OBSTACLE_MODES))
     p.add_argument("--density", type=float, default=15.0)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
