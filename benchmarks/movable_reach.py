@@ -182,7 +182,9 @@ def main():
                     print(f"  {f'within r_foot + |v|dt + {100 * m:.0f} cm':34} {quantiles(r[m].astype(float))}")
                 print(f"  {'free bodies held':34} {quantiles(r['held'].astype(float))}")
                 print(f"  {'fastest free box (m/s)':34} {quantiles(r['speed'])}")
-                print(f"  {'lowest box bottom (mm)':34} {quantiles(1000 * r['bottom'])}")
+                low = np.quantile(1000 * r["bottom"], [0.0, 0.001, 0.01, 0.5]) if r["bottom"].size else [np.nan] * 4
+                print(f"  {'lowest box bottom (mm): min, p0.1, p1, median':46} "
+                      + " ".join(f"{v:6.2f}" for v in low))
                 print(f"  overflow {r['overflow']} (obstacle-passes), static-obstacle contact steps "
                       f"{r['static_contacts']} of {r['steps']}; per trial: {r['displaced']:.1f} displaced, "
                       f"{r['tipped']:.2f} tipped")

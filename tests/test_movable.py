@@ -252,10 +252,17 @@ def test_same_seed_gives_identical_movable_trajectories_and_a_resume_continues_t
 
 def test_walking_through_dense_movable_clutter_is_physical():
     env = make_env(num_envs=4, density=25.0, seed=1)
-    _, traj = walk(env, 150)
+    td, parts, lowest = None, [], math.inf
+    for chunk in range(15):
+        td, part = walk(env, 10, td, start=10 * chunk)
+        parts.append(part)
+        bottom = env._slot_bottom[env.obstacles.valid]      # the true AABB bottom of every box now
+        lowest = min(lowest, float(bottom.min()))
+    traj = torch.cat(parts, 1)
     assert env.scene_harm()["displaced"].sum() > 0           # the blind walk pushes things about
     top, aabb, valid = traj[keys.OBSTACLE_HEIGHT], traj[keys.OBSTACLE_AABB], traj[keys.OBSTACLE_VALID]
     assert torch.isfinite(aabb).all() and (top[valid] >= 0).all() and (top[valid] < 0.4).all()
+    assert lowest > -0.01  # a box pressed under a foot dips into the soft floor contact, never through
     qpos, qvel = env.sim.dynamic_pose()
     held = (env._dyn_slot >= 0).numpy()
     assert np.linalg.norm(qvel[..., :3], axis=-1)[held].max(initial=0.0) < 5.0  # nothing explodes
