@@ -496,7 +496,7 @@ class Go2Env(EnvBase):
         o, valid = self.obstacles, self.obstacles.valid[ids]
         keep = lambda new, cur: torch.where(valid.reshape(valid.shape + (1,) * (new.dim() - 2)), new, cur)  # noqa
         o.xy[ids], o.half[ids] = keep(xy, o.xy[ids]), keep(half, o.half[ids])
-        o.height[ids] = keep(height, o.height[ids])
+        o.height[ids] = keep(height.clamp_min(0.0), o.height[ids])  # see _sync_dynamic
         self._slot_bottom[ids] = torch.where(valid, bottom, torch.zeros_like(bottom))
 
     def _release_all(self, mask: torch.Tensor) -> None:
