@@ -134,6 +134,9 @@ class Go2Env(EnvBase):
         """Movable mode: obstacles found within reach with no free body left, summed over passes."""
         self.static_contact_steps = torch.zeros(n, dtype=torch.long)
         """Movable mode: steps on which the robot touched an obstacle that was a static geom."""
+        self.physics_failures = torch.zeros(n, dtype=torch.long)
+        """Steps whose simulation diverged (MuJoCo reset the env to its initial pose); with movable
+        obstacles the episode then terminates."""
         self._make_specs()
 
     # ------------------------------------------------------------------ public helpers
@@ -223,7 +226,7 @@ class Go2Env(EnvBase):
     # ------------------------------------------------------------------ full state (resume)
     _STATE_TENSORS = ("density", "layout_index", "_slot_index", "stream_overflow", "_step_count",
                       "_latency", "_last_recycle_xy", "_dyn_slot", "_slot_bottom", "dynamic_overflow",
-                      "static_contact_steps")
+                      "static_contact_steps", "physics_failures")
 
     def state_dict_full(self) -> dict:
         """Everything that evolves: physics state, obstacles, per-env model edits, counters and the
@@ -521,9 +524,9 @@ class Go2Env(EnvBase):
                           self._physics["friction"][label].numpy(), self.obstacles.cost[nn, kk].double().numpy(),
                           pos, quat)
 
-    def _sync_dynamic(self) -> None:
-        """Copy the free bodies' poses into their records and slots."""
-        nn, pp = (self._dyn_slot >= 0).nonzero(as_tuple=True)
+    def _sync_dynamic(self, mask: torch.Tensor) -> None:
+        """Copy the free bodies' poses into their records and slots (envs ``mask``)."""
+        nn, pp = ((self._dyn_slot >= 0) & mask[:, None]).nonzero(as_tuple=True)
         if len(nn) == 0:
             return
         kk = self._dyn_slot[nn, pp]
@@ -622,8 +625,10 @@ class Go2Env(EnvBase):
         self._step_count += 1
         contacts = self._contacts(sensors)
         self._last_contacts = contacts
+        diverged = torch.from_numpy(self.sim.diverged.copy())
+        self.physics_failures += diverged
         if self.movable:
-            self._sync_dynamic()
+            self._sync_dynamic(~diverged)
             s = self.sim.sensors
             touched_static = ((sensors[:, :, s.robot_world] - sensors[:, :, s.robot_floor]) > 0.5).any(axis=(1, 2))
             self.static_contact_steps += torch.from_numpy(touched_static)
@@ -634,8 +639,9 @@ class Go2Env(EnvBase):
                 self._steps_since_refresh = 0
                 self._refresh_obstacles()
             if self.movable and self.num_dynamic > 0:
-                self._swap(sensors)
-        return self._observe(contacts=contacts)
+                self._swap(sensors, ~diverged)
+        # (static modes keep their published behaviour: a diverged env is counted, not ended)
+        return self._observe(contacts=contacts, failed=diverged if self.movable else None)
 
     def _maybe_push(self) -> None:
         dr = self.config.domain_randomization
@@ -679,9 +685,11 @@ class Go2Env(EnvBase):
         return {keys.FOOT_OBSTACLE_CONTACT: foot_obstacle, keys.BODY_CONTACT: body}
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, contacts: dict, done: torch.Tensor | None = None) -> TensorDict:
+    def _observe(self, contacts: dict, done: torch.Tensor | None = None, failed: torch.Tensor | None = None
+                 ) -> TensorDict:
         """The output TensorDict. ``done`` given (a reset): those flags and no reward; otherwise
-        the step's terminations, truncations and the env's zero reward."""
+        the step's terminations (and ``failed``, envs whose simulation diverged), truncations and
+        the env's zero reward."""
         cfg, n, sim = self.config, self.num_envs, self.sim
         qpos = torch.from_numpy(sim.qpos())
         qvel = torch.from_numpy(sim.qvel())
@@ -725,6 +733,8 @@ class Go2Env(EnvBase):
             terminated |= pos[:, 2] < cfg.min_base_height
             if cfg.terminate_on_trunk_contact:
                 terminated |= body_contact[:, 0]
+            if failed is not None:
+                terminated |= failed
             truncated = (self._step_count >= cfg.episode_steps) & ~terminated
             out["reward"] = torch.zeros(n, 1)  # the env's own reward is zero (transforms write it)
         else:

@@ -45,6 +45,8 @@ it pushes, so a 7 g pen or a 0.2 kg phone pressed into the floor by a 15 kg robo
 under the defaults (solref 0.02, solimp dmax 0.95: centimetres for the pen, millimetres for the
 phone); the stiffest stable time constant (two time steps) and an impedance of 0.99 keep it
 within a millimetre."""
+MIN_INERTIA_HALF = 0.01
+"""Smallest half extent (m) counted in a free box's rotational inertia (see :meth:`BatchedSim.activate`)."""
 PARKED_QPOS = np.array([0.0, 0.0, PARKED_Z, 1.0, 0.0, 0.0, 0.0])
 """Free-joint pose of a parked dynamic slot (far below the floor; it collides with nothing)."""
 _SAMEFRAME_NONE = int(mujoco.mjtSameFrame.mjSAMEFRAME_NONE)
@@ -209,6 +211,8 @@ class BatchedSim:
         self.dyn_qvel_cols = (self.qvel_slice.start + self.dyn_dof[:, None] + np.arange(6)).astype(np.int64)
         self.parked = np.ones((num_envs, dynamic_slots), dtype=bool)
         """``[N, P]`` dynamic slots holding no box."""
+        self.diverged = np.zeros(num_envs, dtype=bool)
+        """``[N]`` envs whose simulation diverged in the last step (MuJoCo reset them to qpos0)."""
 
     # ------------------------------------------------------------------ state
     def home_state(self) -> np.ndarray:
@@ -236,12 +240,17 @@ class BatchedSim:
         last substep's state.
         """
         self._control[:] = ctrl[:, None, :]
+        time_before = self.state[:, 0].copy()
         self._pool.rollout(
             self.models, self._datas, self.state, self._control,
             control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True, nstep=self.decimation,
             initial_warmstart=None, state=self._state_out, sensordata=self._sensor_out, chunk_size=None,
         )
         self.state[:] = self._state_out[:, -1]
+        # MuJoCo resets an env whose accelerations diverged to its model's qpos0 (time 0) and goes on.
+        advanced = self.state[:, 0] - time_before
+        self.diverged = (advanced < 0.5 * self.decimation * self.nominal.opt.timestep) | \
+            ~np.isfinite(self.state).all(axis=1)
         if self.dynamic_slots:  # parked free bodies fell a little: put them back at rest
             park = self.parked[:, :, None]
             q, v = self.state[:, self.dyn_qpos_cols], self.state[:, self.dyn_qvel_cols]
@@ -334,7 +343,9 @@ class BatchedSim:
         if len(env) == 0:
             return
         size = np.asarray(size, np.float64)
-        s2 = size**2
+        # Rotational inertia as if no half extent were below MIN_INERTIA_HALF: a 6 mm cable spun about
+        # its axis has ~1e-7 kg m² and a graze of a foot sets it spinning until the solver diverges.
+        s2 = np.maximum(size, MIN_INERTIA_HALF) ** 2
         inertia = mass[:, None] / 3.0 * np.stack([s2[:, 1] + s2[:, 2], s2[:, 0] + s2[:, 2], s2[:, 0] + s2[:, 1]], -1)
         rbound = np.linalg.norm(size, axis=-1)
         rgba = fragility_rgba(cost)
