@@ -30,6 +30,11 @@ each trial, over the whole track layout; means per trial):
   notebook 0.2);
 * **tipped**: obstacles left on another face than the one they were placed on.
 
+Bookkeeping of the simulation, summed over a cell's trials: **static_contact_steps** (movable:
+steps on which the robot touched an obstacle the pool of free bodies had missed, immovable for
+that step) and **physics_failures** (steps whose simulation diverged; with movable obstacles the
+trial then ends as a fall).
+
 Confidence intervals (95 %): D by the normal approximation (mean ± 1.96 standard errors over
 trials); S by the Wilson score interval; the pooled ratios (C, C_weighted, leg_contact) by the
 normal approximation of a ratio estimator clustered by trial (delta method), since footsteps of
@@ -282,12 +287,16 @@ class TrialRecords:
     """Their summed fragility φ."""
     tipped: torch.Tensor
     """Obstacles tipped over by the end of the trial (long)."""
+    static_contact_steps: torch.Tensor
+    """Movable obstacles: steps on which the robot touched one that was a static geom (long)."""
+    physics_failures: torch.Tensor
+    """Steps whose simulation diverged (long; the trial then ends as a fall with movable obstacles)."""
 
     @classmethod
     def empty(cls, m: int) -> "TrialRecords":
         long = lambda: torch.zeros(m, dtype=torch.long)  # noqa: E731
         return cls(long(), torch.full((m,), -1, dtype=torch.long), torch.zeros(m), torch.zeros(m), long(), long(),
-                   long(), torch.zeros(m), long(), long(), torch.zeros(m), torch.zeros(m), long())
+                   long(), torch.zeros(m), long(), long(), torch.zeros(m), torch.zeros(m), long(), long(), long())
 
     def __len__(self) -> int:
         return int(self.outcome.shape[0])
@@ -391,4 +400,6 @@ def summarize(records: TrialRecords, length: float, movable: bool = False) -> di
         "track_length": float(length),
         "outcomes": {name: 100.0 * float((records.outcome == i).sum()) / m for i, name in enumerate(OUTCOMES)},
         **harm,
+        "static_contact_steps": int(records.static_contact_steps.sum()) if movable else None,
+        "physics_failures": int(records.physics_failures.sum()),
     }

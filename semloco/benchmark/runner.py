@@ -143,6 +143,8 @@ def run_trials(env: TransformedEnv, policy, protocol: Protocol, layouts, *, on_s
                 records.displacement[rows] = harm["displacement"][ended]
                 records.displaced_fragility[rows] = harm["displaced_fragility"][ended]
                 records.tipped[rows] = harm["tipped"][ended]
+                records.static_contact_steps[rows] = base.static_contact_steps[ended]
+                records.physics_failures[rows] = base.physics_failures[ended]
                 if progress is not None:
                     progress.update(int(ended.sum()))
                 free = ended.nonzero().squeeze(1)

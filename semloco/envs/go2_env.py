@@ -131,12 +131,14 @@ class Go2Env(EnvBase):
         self._rec: dict[str, torch.Tensor] | None = None
         self._slot_bottom = torch.zeros(n, k)
         self.dynamic_overflow = torch.zeros(n, dtype=torch.long)
-        """Movable mode: obstacles found within reach with no free body left, summed over passes."""
+        """Movable mode: obstacles found within reach with no free body left, summed over the
+        episode's passes."""
         self.static_contact_steps = torch.zeros(n, dtype=torch.long)
-        """Movable mode: steps on which the robot touched an obstacle that was a static geom."""
+        """Movable mode: steps of the episode on which the robot touched an obstacle that was a
+        static geom (one the pool missed: for that step it was immovable)."""
         self.physics_failures = torch.zeros(n, dtype=torch.long)
-        """Steps whose simulation diverged (MuJoCo reset the env to its initial pose); with movable
-        obstacles the episode then terminates."""
+        """Steps of the episode whose simulation diverged (MuJoCo reset the env to its initial
+        pose); with movable obstacles the episode then terminates."""
         self._make_specs()
 
     # ------------------------------------------------------------------ public helpers
@@ -384,6 +386,8 @@ class Go2Env(EnvBase):
         if self.movable and self.num_dynamic > 0:  # what the feet touch at the start is free already
             self._swap(self.sim._sensor_out, mask)
         self._step_count[mask] = 0
+        for counter in (self.dynamic_overflow, self.static_contact_steps, self.physics_failures):
+            counter[mask] = 0  # the pool's counters are per episode
         self._prev_action[ids.numpy()] = 0.0
         self._joint_target[ids.numpy()] = self._default.numpy()
 
