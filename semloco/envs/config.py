@@ -28,11 +28,11 @@ def dynamic_slots_for(density: float) -> int:
     """Free bodies P a movable env needs at ``density`` (obstacles/m²): ``ceil(4 + 0.48 ρ)``, 9 at
     10 /m² and 16 at 25 /m².
 
-    Measured by ``benchmarks/movable_reach.py`` (the track, the blind walk and a trained policy):
-    the obstacles within the default reach of the legs number at most 8 at 10 /m² and 12–13 at
-    25 /m² over every step of 32 trials (p99.9: 7 and 12); the rest of the pool holds boxes still
-    sliding or tumbling from a kick. Each free box resting on the floor costs about a tenth of the
-    physics rate of the static model (same benchmark), so the pool is no larger than that.
+    Measured by ``benchmarks/movable_reach.py`` (the track, the blind walk and a trained policy,
+    16 trials each): the obstacles within the default reach of the legs number at most 8–9 at
+    10 /m² and 13–16 at 25 /m² over every step (p99.9: 7, and 11–13); the rest of the pool holds
+    boxes still sliding or tumbling from a kick. Every slot costs physics even when parked (its six
+    dofs) and a held box more (its contacts), so the pool is no larger than that.
     """
     return max(4, math.ceil(4 + 0.48 * density))
 
