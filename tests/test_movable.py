@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from semloco import keys, robot
+from semloco import keys
 from semloco.envs import EnvConfig, Go2Env
 from semloco.envs.catalogue import class_index, class_table
 from semloco.envs.config import dynamic_slots_for
