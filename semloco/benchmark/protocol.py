@@ -28,6 +28,8 @@ from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import MultiplicativeReward, PrivilegedObservation
 
 PAPER_DENSITIES = (10.0, 15.0, 20.0, 25.0)
+EVAL_MODES = ("movable", "rigid", "virtual")
+"""Obstacle modes a benchmark can run (``semloco.envs.EnvConfig.obstacle_mode``)."""
 
 
 @dataclass(frozen=True)
@@ -46,10 +48,19 @@ class Protocol:
     """Track width; the base leaving ``|y| ≤ width / 2`` fails the trial (m)."""
     time_limit_s: float = 50.0
     """Simulated seconds before a trial times out (a failure)."""
-    obstacle_mode: str = "rigid"
-    """``"rigid"`` (the paper's evaluation) or ``"virtual"``."""
+    obstacle_mode: str = "movable"
+    """``"movable"`` (rigid bodies the robot can push away: the paper's evaluation), ``"rigid"``
+    (immovable static boxes) or ``"virtual"``."""
     layout_seed: int = 0
     """Seed of the layout family."""
+    dynamic_slots: int | None = None
+    """Movable mode: free bodies per env (``EnvConfig.dynamic_slots``; None: the env's default for
+    the density)."""
+    separate_obstacles: bool | None = None
+    """Layouts with their overlapping boxes moved apart (``EnvConfig.separate_obstacles``); None:
+    yes for movable obstacles (free bodies cannot start inside each other), no otherwise (the
+    layouts of the static tables). ``True`` with ``"rigid"`` gives static boxes on the movable
+    layouts, which tells what the layouts change apart from what pushing changes."""
     heading_gain: float = 0.5
     """Yaw-rate command per radian of heading error (1/s); 0 commands ω_z = 0."""
     max_yaw_rate: float = 0.5
@@ -75,8 +86,8 @@ class Protocol:
             value = getattr(self, name)
             if not (_is_number(value) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
-        if self.obstacle_mode not in ("rigid", "virtual"):
-            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not 'rigid' or 'virtual'")
+        if self.obstacle_mode not in EVAL_MODES:
+            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not one of {EVAL_MODES}")
         for name in ("heading_gain", "max_yaw_rate", "lateral_gain", "max_lateral_speed"):
             value = getattr(self, name)
             if not (_is_number(value) and math.isfinite(value) and value >= 0):
@@ -97,6 +108,8 @@ class Protocol:
             max_density=float(density), obstacle_classes=CLASS_NAMES, layout="track",
             track=TrackConfig(length=self.track_length, width=self.track_width, layout_seed=self.layout_seed),
             init_joint_noise=0.0, domain_randomization=DomainRandomization(),
+            dynamic_slots=self.dynamic_slots if self.obstacle_mode == "movable" and density > 0 else None,
+            separate_obstacles=self.separate_obstacles,
         )
 
     def task(self, policy_task: TaskConfig, density: float, num_envs: int, nthread: int | None = None,
