@@ -391,3 +391,21 @@ def test_planner_after_the_real_terrain_maps_transform():
     hits = map_collisions(td[keys.FOOT_TARGET], td[keys.MAPS][:, 1], threshold=0.1,
                           foot_radius=0.022)
     assert not (hits & td[keys.FOOT_TARGET_SAFE]).any()
+
+
+def test_the_cached_reach_veto_equals_a_fresh_one_when_commands_change():
+    from semloco.planning import nominal_footholds, raibert_footholds, reach_vetoes
+    from semloco.planning.gait import split_behaviour
+
+    planner = FootholdPlanner(FootholdPlannerConfig())
+    n = 5
+    behaviour = BehaviourParams().to_vector().expand(n, 13).clone()
+    b = split_behaviour(behaviour)
+    for step, vx in enumerate((0.4, 0.4, 0.9)):
+        command = torch.tensor([[vx, 0.0, 0.0]] * n)
+        command[0, 2] = 0.3 * step                                   # one env's command changes each call
+        raibert = raibert_footholds(nominal_footholds(b.stance_width, b.stance_length), command, b.frequency, b.duty)
+        got = planner._reach_vetoes(raibert, command, behaviour, b)
+        fresh = reach_vetoes(raibert, planner.config.reach_check(b.base_height, command, b.duty / b.frequency))
+        assert torch.equal(got, fresh), step
+    assert got.any()                                                 # 0.9 m/s: some candidates out of reach

@@ -17,6 +17,7 @@ from semloco.planning.footholds import (
     map_collisions,
     predict_base_pose,
     raibert_footholds,
+    reach_vetoes,
     search_footholds,
     search_footholds_on_map,
 )
@@ -49,7 +50,7 @@ __all__ = [
     "BEHAVIOUR_DIM", "BEHAVIOUR_FIELDS", "TROT", "WALK_DIAGONAL_SEQUENCE", "WALK_LATERAL_SEQUENCE",
     "BehaviourFields", "BehaviourParams", "FootholdSearch", "ReachCheck", "SwingCheck", "advance_phase", "box_collisions", "corridor_height",
     "elevation_above_ground", "foot_clocks", "foot_phases", "map_collisions", "nominal_footholds",
-    "normalised_foot_phase", "pack_behaviour", "predict_base_pose", "raibert_footholds",
+    "normalised_foot_phase", "pack_behaviour", "predict_base_pose", "raibert_footholds", "reach_vetoes",
     "search_footholds", "search_footholds_on_map", "split_behaviour", "swing_height_reference",
     "swing_height_reference_strict", "swing_mask", "swing_progress", "time_to_touchdown",
     *_TRANSFORMS,

@@ -410,6 +410,30 @@ def _unreachable(raibert: torch.Tensor, offsets: torch.Tensor, reach: ReachCheck
     return out
 
 
+def reach_vetoes(raibert_xy: torch.Tensor, reach: ReachCheck, *, grid_size: int = DEFAULT_GRID_SIZE,
+                 resolution: float = DEFAULT_RESOLUTION) -> torch.Tensor:
+    """The reachability veto of a search, ``[..., 4, M·M]`` bool (grid order): which candidates
+    around ``raibert_xy [..., 4, 2]`` the legs cannot reach (:class:`ReachCheck`). It does not depend
+    on the pose or the obstacles; pass it to the searches as ``vetoed``."""
+    _check_legs_xy("raibert_xy", raibert_xy)
+    batch = raibert_xy.shape[:-2]
+    offsets = _table(grid_size, resolution, 0.0, 0.0, 0.0, 0.0, raibert_xy.dtype, raibert_xy.device).offsets
+    raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
+    return _unreachable(raibert, offsets, reach, batch).reshape(*batch, NUM_LEGS, -1)
+
+
+def _vetoes(raibert, table, reach, vetoed, batch):
+    """``[B, 4, C]`` veto from a precomputed mask or a :class:`ReachCheck` (not both), or None."""
+    if vetoed is None:
+        return _unreachable(raibert, table.offsets, reach, batch)
+    if reach is not None:
+        raise ValueError("give reach or vetoed, not both")
+    if vetoed.shape != (*batch, NUM_LEGS, table.offsets.shape[0]) or vetoed.dtype != torch.bool:
+        raise ValueError(f"vetoed must be a bool tensor of shape {(*batch, NUM_LEGS, table.offsets.shape[0])}, "
+                         f"got {vetoed.dtype} {tuple(vetoed.shape)}")
+    return vetoed.reshape(raibert.shape[0], NUM_LEGS, -1)
+
+
 def _grid_world(pose: torch.Tensor, raibert: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """World centres ``[B, 4, 2]`` and (cos, sin) ``[B, 4]`` of each leg's candidate grid."""
@@ -438,7 +462,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                      w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                      w_collision: float = DEFAULT_W_COLLISION, foot_radius: float = FOOT_RADIUS,
                      margin: float = DEFAULT_SAFETY_MARGIN, reach: ReachCheck | None = None,
-                     swing: SwingCheck | None = None,
+                     swing: SwingCheck | None = None, vetoed: torch.Tensor | None = None,
                      method: Literal["auto", "culled", "dense"] = "auto") -> FootholdSearch:
     """Refine Raibert footholds by an M×M grid search against world obstacle boxes.
 
@@ -466,6 +490,10 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         foot_radius, margin: the boxes are dilated by their sum (m).
         reach: the reachability veto (:class:`ReachCheck`), or None.
         swing: the swing veto (:class:`SwingCheck`), or None.
+        vetoed: ``[..., 4, M·M]`` bool, the reachability veto computed beforehand by
+            :func:`reach_vetoes` (it depends on the Raibert points and the gait only, not on the
+            pose or the obstacles, so a caller can keep it while they stay the same); instead of
+            ``reach``.
         method: ``"culled"`` tests only the boxes near each leg's grid, one interval per grid
             row (fast for many envs); ``"dense"`` tests every candidate against every box (the
             reference, and faster for a handful of envs); ``"auto"`` picks by size. All exact.
@@ -510,7 +538,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
     collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
     blocked = (None if swing is None else
                _swing_blocked(centre, c, s, table.offsets, swing, flat_boxes, valid, batch, foot_radius))
-    unreachable = _unreachable(raibert, table.offsets, reach, batch)
+    unreachable = _vetoes(raibert, table, reach, vetoed, batch)
     return _select(raibert, table, collision, batch, unreachable, w_collision, blocked)
 
 
@@ -640,7 +668,7 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
                             w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                             w_collision: float = DEFAULT_W_COLLISION,
                             foot_radius: float = FOOT_RADIUS, margin: float = DEFAULT_SAFETY_MARGIN,
-                            reach: ReachCheck | None = None) -> FootholdSearch:
+                            reach: ReachCheck | None = None, vetoed: torch.Tensor | None = None) -> FootholdSearch:
     """The grid search of :func:`search_footholds` against a map instead of boxes.
 
     Cells with ``grid_map > threshold`` are obstacles (see :func:`map_collisions`): pass the
@@ -656,6 +684,7 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
             frame.
         foot_radius, margin: obstacle cells are dilated by their sum (m).
         reach: the reachability veto (:class:`ReachCheck`, poses relative to F), or None.
+        vetoed: the same veto computed beforehand (:func:`reach_vetoes`), instead of ``reach``.
 
     Returns:
         :class:`FootholdSearch`, target in frame F.
@@ -689,7 +718,7 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
         return hit.view(-1, NUM_LEGS, grid_size**2)
 
     collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2, _MAP_CHUNK)
-    unreachable = _unreachable(raibert, table.offsets, reach, batch)
+    unreachable = _vetoes(raibert, table, reach, vetoed, batch)
     return _select(raibert, table, collision, batch, unreachable, w_collision)
 
 

@@ -32,6 +32,7 @@ from semloco.planning.footholds import (
     elevation_above_ground,
     predict_base_pose,
     raibert_footholds,
+    reach_vetoes,
     search_footholds,
     search_footholds_on_map,
 )
@@ -316,6 +317,8 @@ class FootholdPlanner(Transform):
         self.register_buffer("_safe", None)           # [*batch, 4]
         self.register_buffer("_raibert_world", None)  # [*batch, 4, 2]
         self.register_buffer("_liftoff", None)        # [*batch, 4, 2] world, where each swing began
+        self._veto_key: torch.Tensor | None = None      # [*batch, 3 + 9] command and gait of the cached veto
+        self._veto: torch.Tensor | None = None          # [*batch, 4, M·M]
         self.register_buffer("_was_swing", None)      # [*batch, 4]
 
     # -- planning
@@ -336,7 +339,7 @@ class FootholdPlanner(Transform):
         else:
             horizon = torch.zeros(raibert.shape[:-1], dtype=base_pose.dtype, device=base_pose.device)
         touchdown = predict_base_pose(base_pose[..., None, :], command[..., None, :], horizon)
-        reach = cfg.reach_check(b.base_height, command, b.duty / b.frequency)
+        vetoed = self._reach_vetoes(raibert, command, tensordict.get(keys.BEHAVIOUR).to(base_pose.dtype), b)
         if cfg.source == "boxes":
             swing = None
             if cfg.step_height is not None and keys.FOOT_POS in tensordict.keys():
@@ -344,7 +347,7 @@ class FootholdPlanner(Transform):
                 swing = SwingCheck(start.to(base_pose.dtype), _get(tensordict, keys.OBSTACLE_HEIGHT),
                                    cfg.step_height)
             result = search_footholds(raibert, touchdown, _get(tensordict, keys.OBSTACLE_AABB),
-                                      _get(tensordict, keys.OBSTACLE_VALID), reach=reach, swing=swing,
+                                      _get(tensordict, keys.OBSTACLE_VALID), vetoed=vetoed, swing=swing,
                                       **cfg.search_kwargs())
             world = touchdown[..., :2] + rotate_2d(result.target, touchdown[..., 2])
             return world, result.safe, touchdown[..., :2] + rotate_2d(raibert, touchdown[..., 2])
@@ -362,10 +365,36 @@ class FootholdPlanner(Transform):
         relative = torch.cat([world_to_heading(touchdown[..., :2], map_pose),
                               touchdown[..., 2:] - map_pose[..., None, 2:]], dim=-1)
         result = search_footholds_on_map(raibert, grid_map, threshold=threshold,
-                                         frame_pose=relative, reach=reach, **cfg.search_kwargs())
+                                         frame_pose=relative, vetoed=vetoed, **cfg.search_kwargs())
         in_map_frame = relative[..., :2] + rotate_2d(result.target, relative[..., 2])
         raibert_map = relative[..., :2] + rotate_2d(raibert, relative[..., 2])
         return heading_to_world(in_map_frame, map_pose), result.safe, heading_to_world(raibert_map, map_pose)
+
+    def _reach_vetoes(self, raibert, command, behaviour, b) -> torch.Tensor | None:
+        """The search's reachability veto, recomputed only for the envs whose command or gait
+        (behaviour without the foot clocks) changed since the last call: it depends on nothing
+        else, and commands change once per command period while the veto is the costliest part
+        of a planner step."""
+        if not self.config.reach_veto:
+            return None
+        gait = torch.cat([behaviour[..., :FOOT_CLOCKS_SLICE.start], behaviour[..., FOOT_CLOCKS_SLICE.stop:]], -1)
+        key = torch.cat([command, gait], -1)
+        cached = self._veto_key is not None and self._veto_key.shape == key.shape
+        changed = ~(key == self._veto_key).all(-1) if cached else torch.ones(key.shape[:-1], dtype=torch.bool,
+                                                                           device=key.device)
+        if cached and not changed.any():
+            return self._veto
+        rows = changed.nonzero(as_tuple=True)
+        reach = self.config.reach_check(b.base_height[rows], command[rows], (b.duty / b.frequency)[rows])
+        fresh = reach_vetoes(raibert[rows], reach, grid_size=self.config.grid_size,
+                             resolution=self.config.resolution)
+        if not cached:
+            self._veto = torch.zeros(*key.shape[:-1], NUM_LEGS, fresh.shape[-1], dtype=torch.bool,
+                                     device=key.device)
+        self._veto = self._veto.clone()
+        self._veto[rows] = fresh
+        self._veto_key = key.clone()
+        return self._veto
 
     def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor,
                raibert: torch.Tensor):
