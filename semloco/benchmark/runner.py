@@ -218,11 +218,12 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
         summaries[policy.name], records[policy.name] = {}, {}
         for density in protocol.densities:
             key = density_key(density)
+            movable = protocol.obstacle_mode == "movable" and density > 0
             log_path = None if trajectory_dir is None else Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
             if (policy.name, key) in done and (log_path is None or log_path.is_file()):
                 _, rec = cells.read_cell(done[(policy.name, key)])
                 records[policy.name][key] = rec
-                summaries[policy.name][key] = summarize(rec, protocol.track_length)
+                summaries[policy.name][key] = summarize(rec, protocol.track_length, movable=movable)
                 bar.update(len(rec))
                 continue
             bar.set_postfix_str(f"{policy.name} ρ={key}")
@@ -237,8 +238,7 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
             finally:
                 env.close()
             records[policy.name][key] = rec
-            summaries[policy.name][key] = summarize(rec, protocol.track_length,
-                                                    movable=protocol.obstacle_mode == "movable" and density > 0)
+            summaries[policy.name][key] = summarize(rec, protocol.track_length, movable=movable)
             if recorder is not None:
                 recorder.save(log_path, policy=policy.name, source=policy.source, density=float(density),
                               protocol=asdict(protocol), trials=rec.as_dict(), outcomes=list(OUTCOMES))
