@@ -12,9 +12,9 @@ leg IK + damped least squares under the joint ranges, knee above its foot and ab
   robot; ``raibert_footholds`` + ``search_footholds`` pick each foot's target in the touchdown
   heading frame. Each target is checked at touchdown (base at the sampled height, level) and at
   lift-off (the same world foothold after the base has followed the command for the stance time).
-* **scripted-gait rollouts**: the scripted walk (:mod:`semloco.scripted`) stepping onto the
-  planner's targets among virtual obstacles at each density; every target is checked at the
-  step its foot touches down, against the base's actual height and tilt.
+* **planned-walk rollouts**: the scripted walk placing each foot closed loop on the planner's
+  targets (:class:`semloco.scripted.PlannedWalk`) among virtual obstacles at each density; every
+  target is checked at the step its foot touches down, against the base's actual height and tilt.
 
 Prints a summary, writes ``reachability.png`` (each leg's reachable ground region in the heading
 frame at ``--base-height``, the planner's search grid at the nominal command and the chosen
@@ -25,7 +25,6 @@ is below F.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -39,6 +38,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from semloco import keys, robot  # noqa: E402
+from semloco.cli import Parser, check_densities, check_float, check_int, input_errors, writable_dir  # noqa: E402
 from semloco.geometry import quat_rotate_inverse, quat_to_rpy, world_to_heading  # noqa: E402
 from semloco.kinematics import Go2Kinematics  # noqa: E402
 from semloco.perception import random_obstacles  # noqa: E402
@@ -100,7 +100,8 @@ def liftoff_targets(target_xy: torch.Tensor, command: torch.Tensor, frequency: t
 def check_sampled(kin: Go2Kinematics, states: dict, planner: FootholdPlannerConfig) -> dict:
     """Plan every state, check touchdown and lift-off reachability of each target."""
     raibert = raibert_points(states)
-    plan = search_footholds(raibert, states["pose"], states["boxes"], states["valid"],
+    reach = planner.reach_check(states["base_height"], states["command"], states["duty"] / states["frequency"])
+    plan = search_footholds(raibert, states["pose"], states["boxes"], states["valid"], reach=reach,
                             **planner.search_kwargs())
     height = states["base_height"]
     touchdown = kin.reachable(kin.heading_targets_to_base(plan.target, height), base_height=height)
@@ -217,9 +218,9 @@ def check_rollouts(kin: Go2Kinematics, densities, num_envs: int, seconds: float,
     checked at the step its foot touches down (schedule), in the base's actual pose. Envs that
     terminate stop counting."""
     from semloco.envs import EnvConfig
-    from semloco.scripted import ScriptedWalk, make_scripted_env
+    from semloco.scripted import PlannedWalk, make_scripted_env
 
-    policy = ScriptedWalk(follow_planner=True, kinematics=kin)
+    policy = PlannedWalk(kinematics=kin)
     steps = int(round(seconds / robot.POLICY_DT))
     out = {}
     for density in densities:
@@ -326,7 +327,7 @@ def region_figure(kin: Go2Kinematics, path: Path, base_height: float, heights: t
 
 # ---------------------------------------------------------------------------- main
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--densities", type=float, nargs="+", default=[10, 15, 20, 25])
     parser.add_argument("--states", type=int, default=2000, help="sampled states per density")
     parser.add_argument("--grid-states", type=int, default=240,
@@ -342,8 +343,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/figures"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.states < 1:
-        parser.error("--states must be >= 1")
+    with input_errors(parser):  # everything, the output folder included, before the work
+        check_densities("--densities", args.densities)
+        check_int("--states", args.states, 1)
+        check_int("--grid-states", args.grid_states, 1)
+        check_int("--rollout-envs", args.rollout_envs, 0)
+        check_float("--rollout-seconds", args.rollout_seconds, positive=True)
+        if args.base_height is not None:
+            check_float("--base-height", args.base_height, positive=True)
+        check_float("--grid-threshold", args.grid_threshold, 0.0, 1.0)
+        check_int("--worst", args.worst, 0)
+        if args.fail_below is not None:
+            check_float("--fail-below", args.fail_below, minimum=0.0)
+        writable_dir(args.out, "--out")
     torch.manual_seed(args.seed)
     start = time.time()
     kin = Go2Kinematics()
@@ -419,7 +431,7 @@ def main(argv=None) -> int:
     print(f"overall {overall:.4f}")
     if "rollout" in result:
         for d, r in result["rollout"].items():
-            print(f"scripted walk at density {d}: {r['touchdowns']} touchdowns, reachable "
+            print(f"planned walk at density {d}: {r['touchdowns']} touchdowns, reachable "
                   f"{r['reachable_fraction']}, min margin {r['min_margin_rad']} rad, mean base height "
                   f"{r['mean_base_height']} m, {r['terminated_envs']} envs terminated")
     nominal, sampled = result["grid"]["nominal"], result["grid"]["sampled"]

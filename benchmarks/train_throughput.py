@@ -405,7 +405,7 @@ def main():
     p.add_argument("--preset", default="cpu")
     p.add_argument("--networks", choices=("preset", "paper"), default="preset",
                    help="the preset's network sizes or the paper's ([512, 256, 128] MLPs, (8, 16) CNN, 64 features)")
-    p.add_argument("--stage", type=int, default=0, help="0: virtual obstacles, 1: rigid")
+    p.add_argument("--stage", type=int, default=0, help="0: virtual obstacles, 1: movable (stage 2)")
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--reps", type=int, default=5, help="repetitions of each network timing (--profile)")

@@ -52,7 +52,7 @@ def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))  # written atomically
 
 
-def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
+def test_slim_copy_serves_evaluation_but_not_resume(tmp_path, capsys):
     from semloco.benchmark.policies import load_policy
     from semloco.rl.train import main, slim_checkpoint
 
@@ -64,8 +64,9 @@ def test_slim_copy_serves_evaluation_but_not_resume(tmp_path):
     for k, v in full["trainer"]["actor"].items():
         assert torch.equal(v, small["trainer"]["actor"][k])
     assert load_policy(f"tiny={slim}").name == "tiny"
-    with pytest.raises(SystemExit, match="slim"):
+    with pytest.raises(SystemExit) as exit_:
         main(["--resume", str(slim)])
+    assert exit_.value.code == 2 and "slim" in capsys.readouterr().err
 
 
 def test_bad_overrides_are_named():
@@ -213,3 +214,11 @@ def test_collector_processes_leave_the_torch_threads_as_they_were():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+def test_snapshots_are_slim_and_taken_every_so_many_env_steps(tmp_path):
+    overrides = TINY + ["snapshot_every_steps=64"]
+    cfg = build_config("smoke", overrides, None, 1)
+    train(cfg, tmp_path, overrides=overrides, progress=False, max_iterations=4)   # 32 env steps each
+    names = sorted(p.name for p in (tmp_path / "snapshots").glob("*.pt"))
+    assert names == ["virtual_000000064.pt", "virtual_000000128.pt"]
+    snap = load_checkpoint(tmp_path / "snapshots" / names[-1])
+    assert snap["slim"] and snap["trainer"]["env_steps"] == 128 and "optimizer" not in snap["trainer"]

@@ -7,6 +7,9 @@
 * ``"blind-walk"``: the scripted open-loop walk of :mod:`semloco.scripted` (joint trajectories
   from the gait clock, no perception), the benchmark's reference for the step collision rate of a
   policy that cannot see;
+* ``"planned-walk"``: the same walk placing every swing foot closed loop on the planner's target
+  (:class:`semloco.scripted.PlannedWalk`, ground-truth obstacles): the ceiling of the foothold
+  planner with a controller that lands where it is told;
 * a path to a training checkpoint (``*.pt`` of :mod:`semloco.rl.train`), optionally named as
   ``NAME=PATH``: the actor's mean action (deterministic), run on the observation, map and planner
   settings the checkpoint's stage was trained with.
@@ -25,10 +28,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from semloco import robot
-from semloco.rl.networks import ACTOR_IN_KEYS, LIN_VEL_ESTIMATE, Actor
+from semloco.rl.networks import LIN_VEL_ESTIMATE, Actor
 from semloco.rl.task import TaskConfig
 
-BUILTIN_POLICIES: tuple[str, ...] = ("stand", "blind-walk")
+BUILTIN_POLICIES: tuple[str, ...] = ("stand", "blind-walk", "planned-walk")
 
 
 @dataclass
@@ -66,37 +69,41 @@ class StandPolicy(TensorDictModuleBase):
 class ActorPolicy(TensorDictModuleBase):
     """The trained actor's mean action (what the Gaussian policy outputs in deterministic mode).
 
-    Reads :data:`semloco.rl.networks.ACTOR_IN_KEYS`; writes ``action [N, 12]`` and the velocity
+    Reads the actor's ``in_keys`` (:func:`semloco.rl.networks.actor_in_keys`); writes ``action [N, 12]`` and the velocity
     estimate ``lin_vel_estimate [N, 3]``.
     """
 
     def __init__(self, actor: Actor):
         super().__init__()
         self.actor = actor.eval()
-        self.in_keys, self.out_keys = list(ACTOR_IN_KEYS), ["action", LIN_VEL_ESTIMATE]
+        self.in_keys, self.out_keys = list(actor.in_keys), ["action", LIN_VEL_ESTIMATE]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        loc, v_hat = self.actor(*[tensordict.get(k) for k in ACTOR_IN_KEYS])
+        loc, v_hat = self.actor(*[tensordict.get(k) for k in self.in_keys])
         tensordict.set("action", loc)
         tensordict.set(LIN_VEL_ESTIMATE, v_hat)
         return tensordict
 
 
-def load_actor(path: str | Path) -> tuple[Actor, TaskConfig, dict]:
-    """Actor, the task of its stage and the raw checkpoint of a training checkpoint ``path``."""
-    from semloco.rl.train import CHECKPOINT_FORMAT, build_config, load_checkpoint
+def load_actor(path: str | Path, flag: str = "checkpoint") -> tuple[Actor, TaskConfig, dict]:
+    """Actor, the task of its stage and the raw checkpoint of a training checkpoint ``path``.
 
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint: {str(path)!r} is not a file")
-    ck = load_checkpoint(path)
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "trainer" not in ck:
-        raise ValueError(f"checkpoint: {str(path)!r} is not a semloco training checkpoint")
-    cfg = build_config(ck["preset"], ck["overrides"], ck["ablation"], ck["seed"])
+    Raises ``ValueError`` (:class:`semloco.rl.train.CheckpointError`) naming ``flag`` when the file
+    is missing, unreadable, not a semloco checkpoint or does not fit its own config.
+    """
+    from semloco.rl.train import CheckpointError, checkpoint_config, read_checkpoint
+
+    ck = read_checkpoint(path, flag)
+    cfg = checkpoint_config(ck, flag)
     actor = Actor(cfg.networks)
-    actor.load_state_dict(ck["trainer"]["actor"])
-    return actor.eval(), cfg.stage_task(int(ck["stage"])), ck
+    try:
+        actor.load_state_dict(ck["trainer"]["actor"])
+        task = cfg.stage_task(int(ck["stage"]))
+    except (KeyError, RuntimeError, ValueError, IndexError, TypeError) as e:
+        raise CheckpointError(f"{flag}: {str(path)!r} does not fit the config it records "
+                              f"({str(e).strip().splitlines()[0][:120] if str(e).strip() else type(e).__name__})") from None
+    return actor.eval(), task, ck
 
 
 def load_policy(spec: str) -> EvalPolicy:
@@ -105,20 +112,21 @@ def load_policy(spec: str) -> EvalPolicy:
         raise ValueError(f"policy: expected a built-in name or a checkpoint path, got {spec!r}")
     if spec == "stand":
         return EvalPolicy("stand", StandPolicy(), TaskConfig(), "builtin")
-    if spec == "blind-walk":
+    if spec in ("blind-walk", "planned-walk"):
         from semloco.planning.transforms import GaitClockConfig
-        from semloco.scripted import ScriptedWalk
+        from semloco.scripted import PlannedWalk, ScriptedWalk
 
-        walk = ScriptedWalk()  # the clock (which the walk reads) and the planner run the walk's gait
-        return EvalPolicy("blind-walk", walk, TaskConfig(gait=GaitClockConfig(behaviour=walk.config.behaviour())),
+        walk = ScriptedWalk() if spec == "blind-walk" else PlannedWalk()
+        # the clock (which the walk reads) and the planner run the walk's gait
+        return EvalPolicy(spec, walk, TaskConfig(gait=GaitClockConfig(behaviour=walk.config.behaviour())),
                           "builtin")
     name, sep, path = spec.partition("=")
     if not sep:
         name, path = _checkpoint_name(Path(spec)), spec
     if not Path(path).is_file():
-        raise ValueError(f"policy: {spec!r} is neither a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
-                         f"nor an existing checkpoint file")
-    actor, task, _ = load_actor(path)
+        raise ValueError(f"--policy: {spec!r} is neither a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
+                         f"nor an existing checkpoint file ({path!r} does not exist)")
+    actor, task, _ = load_actor(path, "--policy")
     return EvalPolicy(name, ActorPolicy(actor), task, str(path))
 
 

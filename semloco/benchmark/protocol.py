@@ -28,6 +28,8 @@ from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import MultiplicativeReward, PrivilegedObservation
 
 PAPER_DENSITIES = (10.0, 15.0, 20.0, 25.0)
+EVAL_MODES = ("movable", "rigid", "virtual")
+"""Obstacle modes a benchmark can run (``semloco.envs.EnvConfig.obstacle_mode``)."""
 
 
 @dataclass(frozen=True)
@@ -46,10 +48,19 @@ class Protocol:
     """Track width; the base leaving ``|y| ≤ width / 2`` fails the trial (m)."""
     time_limit_s: float = 50.0
     """Simulated seconds before a trial times out (a failure)."""
-    obstacle_mode: str = "rigid"
-    """``"rigid"`` (the paper's evaluation) or ``"virtual"``."""
+    obstacle_mode: str = "movable"
+    """``"movable"`` (rigid bodies the robot can push away: the paper's evaluation), ``"rigid"``
+    (immovable static boxes) or ``"virtual"``."""
     layout_seed: int = 0
     """Seed of the layout family."""
+    dynamic_slots: int | None = None
+    """Movable mode: free bodies per env (``EnvConfig.dynamic_slots``; None: the env's default for
+    the density)."""
+    separate_obstacles: bool | None = None
+    """Layouts with their overlapping boxes moved apart (``EnvConfig.separate_obstacles``); None:
+    yes for movable obstacles (free bodies cannot start inside each other), no otherwise (the
+    layouts of the static tables). ``True`` with ``"rigid"`` gives static boxes on the movable
+    layouts, which tells what the layouts change apart from what pushing changes."""
     heading_gain: float = 0.5
     """Yaw-rate command per radian of heading error (1/s); 0 commands ω_z = 0."""
     max_yaw_rate: float = 0.5
@@ -72,14 +83,17 @@ class Protocol:
         if not (isinstance(self.trials, int) and self.trials >= 1):
             raise ValueError(f"trials: must be an int >= 1, got {self.trials!r}")
         for name in ("forward_speed", "track_length", "track_width", "time_limit_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        if self.obstacle_mode not in ("rigid", "virtual"):
-            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not 'rigid' or 'virtual'")
-        if self.heading_gain < 0 or self.max_yaw_rate < 0:
-            raise ValueError("heading_gain and max_yaw_rate must be >= 0")
-        if self.lateral_gain < 0 or self.max_lateral_speed < 0:
-            raise ValueError("lateral_gain and max_lateral_speed must be >= 0")
+            value = getattr(self, name)
+            if not (_is_number(value) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+        if self.obstacle_mode not in EVAL_MODES:
+            raise ValueError(f"obstacle_mode: {self.obstacle_mode!r} is not one of {EVAL_MODES}")
+        for name in ("heading_gain", "max_yaw_rate", "lateral_gain", "max_lateral_speed"):
+            value = getattr(self, name)
+            if not (_is_number(value) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0 (0 turns the hold off), got {value!r}")
+        if not isinstance(self.layout_seed, int) or isinstance(self.layout_seed, bool):
+            raise ValueError(f"layout_seed: must be an int, got {self.layout_seed!r}")
         if self.min_air_steps < 1:
             raise ValueError(f"min_air_steps: must be >= 1, got {self.min_air_steps}")
 
@@ -94,6 +108,8 @@ class Protocol:
             max_density=float(density), obstacle_classes=CLASS_NAMES, layout="track",
             track=TrackConfig(length=self.track_length, width=self.track_width, layout_seed=self.layout_seed),
             init_joint_noise=0.0, domain_randomization=DomainRandomization(),
+            dynamic_slots=self.dynamic_slots if self.obstacle_mode == "movable" and density > 0 else None,
+            separate_obstacles=self.separate_obstacles,
         )
 
     def task(self, policy_task: TaskConfig, density: float, num_envs: int, nthread: int | None = None,
@@ -104,6 +120,10 @@ class Protocol:
         return replace(policy_task, env=env, command=CommandConfig(fixed=(self.forward_speed, 0.0, 0.0)),
                        gait=gait, observation=replace(policy_task.observation, noise=False),
                        density=DensityConfig(enabled=False), seed=seed, slim_output=False)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def density_key(density: float) -> str:
@@ -133,9 +153,10 @@ class HeadingHold(Transform):
 
     def __init__(self, gain: float = 0.5, max_rate: float = 0.5, heading: float = 0.0,
                  lateral_gain: float = 0.0, max_lateral: float = 0.2):
-        if gain < 0 or max_rate < 0 or lateral_gain < 0 or max_lateral < 0:
-            raise ValueError(f"gain, max_rate, lateral_gain and max_lateral must be >= 0, got "
-                             f"{gain}, {max_rate}, {lateral_gain}, {max_lateral}")
+        for name, value in (("gain", gain), ("max_rate", max_rate), ("lateral_gain", lateral_gain),
+                            ("max_lateral", max_lateral), ("heading", heading)):
+            if not (math.isfinite(value) and (value >= 0 or name == "heading")):
+                raise ValueError(f"{name}: must be a finite number{'' if name == 'heading' else ' >= 0'}, got {value}")
         super().__init__(in_keys=[keys.COMMAND, keys.BASE_POSE], out_keys=[keys.COMMAND])
         self.gain, self.max_rate, self.heading = float(gain), float(max_rate), float(heading)
         self.lateral_gain, self.max_lateral = float(lateral_gain), float(max_lateral)

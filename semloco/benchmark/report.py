@@ -12,29 +12,40 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
-from semloco.benchmark.metrics import OUTCOMES, TrialRecords
+from semloco.benchmark.metrics import HARM_METRICS, OUTCOMES, TrialRecords
 from semloco.benchmark.protocol import density_key
 from semloco.benchmark.runner import Evaluation
 from semloco.versions import package_versions
 
 # ------------------------------------------------------------------------------ reporting
 TABLE_METRICS = (("D", "D (m)", "{:.2f}"), ("S", "S (%)", "{:.1f}"), ("C", "C (%)", "{:.1f}"))
+HARM_TABLE_METRICS = (("displaced", "moved", "{:.1f}"), ("displaced_weighted", "φ·moved", "{:.1f}"))
+"""Harm columns of the printed table (objects displaced > 1 cm per trial, fragility-weighted),
+shown when some cell has them (movable obstacles)."""
+
+
+def _has_harm(summaries: dict[str, dict[str, dict]]) -> bool:
+    return any(isinstance(s.get("displaced"), float) and math.isfinite(s["displaced"])
+               for per_density in summaries.values() for s in per_density.values())
 
 
 def format_table(summaries: dict[str, dict[str, dict]], densities: tuple[float, ...]) -> str:
-    """The paper's layout: rows = policies, column groups = densities, each D / S / C."""
+    """The paper's layout: rows = policies, column groups = densities, each D / S / C, and the
+    harm to the scene (objects moved per trial, plain and fragility-weighted) with movable
+    obstacles."""
+    metrics = TABLE_METRICS + (HARM_TABLE_METRICS if _has_harm(summaries) else ())
     name_w = max([len("Policy")] + [len(p) for p in summaries])
     cell_w = 8
-    group_w = cell_w * len(TABLE_METRICS)
+    group_w = cell_w * len(metrics)
     line1 = " " * name_w + " | " + " | ".join(f"{density_key(d) + ' obstacles/m²':^{group_w}}" for d in densities)
     line2 = f"{'Policy':<{name_w}} | " + " | ".join(
-        "".join(f"{label:>{cell_w}}" for _, label, _ in TABLE_METRICS) for _ in densities)
+        "".join(f"{label:>{cell_w}}" for _, label, _ in metrics) for _ in densities)
     rows = [line1, line2, "-" * len(line2)]
     for name, per_density in summaries.items():
         cells = []
         for d in densities:
             s = per_density.get(density_key(d), {})
-            cells.append("".join(f"{_fmt(s.get(k), fmt):>{cell_w}}" for k, _, fmt in TABLE_METRICS))
+            cells.append("".join(f"{_fmt(s.get(k), fmt):>{cell_w}}" for k, _, fmt in metrics))
         rows.append(f"{name:<{name_w}} | " + " | ".join(cells))
     return "\n".join(rows)
 
@@ -55,18 +66,23 @@ def _json_ready(obj):
     return obj
 
 
-CSV_COLUMNS = ("D", "S", "C", "C_weighted", "leg_contact", "trunk_contact")
+CSV_COLUMNS = ("D", "S", "C", "C_weighted", "leg_contact", "trunk_contact") + HARM_METRICS
+"""Summary columns of ``results.csv`` (value, low, high); harm columns are empty for static or
+virtual obstacles and for evaluations written before they existed."""
 VERSIONS_KEY = "versions"
 """Entry of ``protocol.json`` holding :func:`semloco.versions.package_versions` of the run (a merge
 of runs on one stack keeps it once, of runs on several stacks keeps each folder's)."""
 
 
-def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
-    """``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json`` and ``results.png``."""
+def write_results(result: Evaluation, out: Path, plot: bool = True) -> dict[str, Path]:
+    """``results.json``, ``results.csv``, ``trials.csv``, ``protocol.json`` and (``plot``) ``results.png``.
+
+    Also for an unfinished evaluation (the cells done so far), as the benchmark does after each cell.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {name: out / name for name in ("results.json", "results.csv", "trials.csv", "protocol.json",
-                                           "results.png")}
+    names = ("results.json", "results.csv", "trials.csv", "protocol.json") + (("results.png",) if plot else ())
+    paths = {name: out / name for name in names}
     paths["results.json"].write_text(json.dumps(_json_ready(result.summaries), indent=1))
     protocol = {**_json_ready(asdict(result.protocol)), VERSIONS_KEY: package_versions()}
     paths["protocol.json"].write_text(json.dumps(protocol, indent=1))
@@ -82,7 +98,8 @@ def write_results(result: Evaluation, out: Path) -> dict[str, Path]:
                     vals = [cols[c][i] for c in fields_]
                     vals[fields_.index("outcome")] = OUTCOMES[vals[fields_.index("outcome")]]
                     w.writerow([name, key] + [_csv(v) for v in vals])
-    plot_results(result.summaries, result.protocol.densities, paths["results.png"])
+    if plot:
+        plot_results(result.summaries, result.protocol.densities, paths["results.png"])
     return paths
 
 
@@ -99,7 +116,8 @@ def _write_summary_csv(summaries: dict[str, dict[str, dict]], path: Path) -> Non
             for key, s in per_density.items():
                 row = [name, key]
                 for c in CSV_COLUMNS:
-                    row += [_csv(s[c]), _csv(s[f"{c}_ci"][0]), _csv(s[f"{c}_ci"][1])]
+                    v, ci = s.get(c), s.get(f"{c}_ci") or [None, None]
+                    row += [_csv(v), _csv(ci[0]), _csv(ci[1])]
                 row += [s["trials"], s["footsteps"], s["colliding_footsteps"], _csv(s["mean_duration_s"])]
                 row += [_csv(s["outcomes"][o]) for o in OUTCOMES]
                 w.writerow(row)
@@ -134,10 +152,17 @@ def merge_results(dirs: list[Path], out: Path, renames: list[dict[str, str]] | N
         versions[str(d)] = this.pop(VERSIONS_KEY, None)
         if protocol is None:
             protocol = this
-        elif this != protocol:
+        else:
+            # a field missing from an older folder has its default, None (fields added later)
             diff = sorted(k for k in set(this) | set(protocol) if this.get(k) != protocol.get(k))
-            raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
+            if diff:
+                raise ValueError(f"merge: {d} was evaluated under another protocol (fields differ: {diff})")
         found = json.loads((d / "results.json").read_text())
+        for policy, per_density in found.items():
+            missing = [density_key(x) for x in this["densities"] if density_key(x) not in per_density]
+            if missing:
+                raise ValueError(f"merge: {d} is unfinished (policy {policy!r} lacks density {', '.join(missing)}); "
+                                 f"rerun its evaluation with the same --out to finish it")
         unknown = sorted(set(rename) - set(found))
         if unknown:
             raise ValueError(f"merge: {d} has no policy {unknown[0]!r} to rename (it has {sorted(found)})")
@@ -182,6 +207,8 @@ def parse_merge_spec(spec: str) -> tuple[Path, dict[str, str]]:
 
 
 def _csv(v):
+    if v is None:
+        return ""
     if isinstance(v, float):
         return "" if not math.isfinite(v) else f"{v:.6g}"
     return v
@@ -196,15 +223,16 @@ def plot_results(summaries: dict[str, dict[str, dict]], densities: tuple[float, 
     import numpy as np
 
     names = list(summaries)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+    panels = TABLE_METRICS + ((("displaced", "objects moved > 1 cm / trial", ""),) if _has_harm(summaries) else ())
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), constrained_layout=True)
     x = np.arange(len(densities))
     width = 0.8 / max(1, len(names))
-    for ax, (metric, label, _) in zip(axes, TABLE_METRICS):
+    for ax, (metric, label, _) in zip(axes, panels):
         for j, name in enumerate(names):
             vals, lo, hi = [], [], []
             for d in densities:
                 s = summaries[name][density_key(d)]
-                v = s[metric]
+                v = s.get(metric)
                 ok = v is not None and math.isfinite(v)
                 vals.append(v if ok else 0.0)
                 lo.append(max(0.0, v - s[f"{metric}_ci"][0]) if ok else 0.0)
@@ -212,7 +240,7 @@ def plot_results(summaries: dict[str, dict[str, dict]], densities: tuple[float, 
             pos = x + (j - (len(names) - 1) / 2) * width
             ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=name)
             for xp, d in zip(pos, densities):
-                v = summaries[name][density_key(d)][metric]
+                v = summaries[name][density_key(d)].get(metric)
                 if v is None or not math.isfinite(v):
                     ax.text(xp, 0, "n/a", ha="center", va="bottom", fontsize=7)
         if metric != "D":

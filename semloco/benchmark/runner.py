@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -86,7 +87,7 @@ def run_trials(env: TransformedEnv, policy, protocol: Protocol, layouts, *, on_s
     m = int(layouts.numel())
     if m == 0:
         raise ValueError("layouts: no trials to run")
-    rigid = base.config.obstacle_mode == "rigid"
+    rigid = base.config.physical_obstacles
     length, half_width = protocol.track_length, 0.5 * protocol.track_width
     records = TrialRecords.empty(m)
     trial = torch.full((n,), -1, dtype=torch.long)
@@ -138,6 +139,13 @@ def run_trials(env: TransformedEnv, policy, protocol: Protocol, layouts, *, on_s
                 records.colliding_footsteps[rows] = run.colliding[ended]
                 records.harm[rows] = run.harm[ended]
                 records.leg_contact_steps[rows] = run.leg_steps[ended]
+                harm = base.scene_harm()
+                records.displaced[rows] = harm["displaced"][ended]
+                records.displacement[rows] = harm["displacement"][ended]
+                records.displaced_fragility[rows] = harm["displaced_fragility"][ended]
+                records.tipped[rows] = harm["tipped"][ended]
+                records.static_contact_steps[rows] = base.static_contact_steps[ended]
+                records.physics_failures[rows] = base.physics_failures[ended]
                 if progress is not None:
                     progress.update(int(ended.sum()))
                 free = ended.nonzero().squeeze(1)
@@ -178,17 +186,29 @@ class Evaluation:
 
 def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num_envs: int = 250,
              nthread: int | None = None, seed: int = 0, progress: bool = True,
-             trajectory_dir: Path | None = None) -> Evaluation:
+             trajectory_dir: Path | None = None, out: Path | None = None,
+             on_cell: Callable[[Evaluation], None] | None = None) -> Evaluation:
     """Evaluate ``policies`` under ``protocol``; one batched run per (policy, density).
 
     ``seed`` seeds the env and the transforms (which draw nothing random under this protocol's
     settings with ground-truth maps); the layouts depend on ``protocol.layout_seed`` only.
+
+    ``out``: each finished (policy, density) cell is written to ``out/cells/`` as it completes
+    (:mod:`semloco.benchmark.cells`), and cells already there from an earlier run under the same
+    protocol are read instead of run (a cell whose trajectory log is asked for and missing runs
+    again). ``on_cell`` is called with the evaluation so far after each cell.
     """
     from tqdm import tqdm
 
-    if num_envs < 1:
-        raise ValueError(f"num_envs: must be >= 1, got {num_envs}")
+    from semloco.benchmark import cells
+
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+    if nthread is not None and (isinstance(nthread, bool) or not isinstance(nthread, int) or nthread < 1):
+        raise ValueError(f"nthread: must be an int >= 1 (MuJoCo rollout threads) or None for all cores, "
+                         f"got {nthread!r}")
     unique_names(policies)
+    done = cells.check_cells(out, protocol, policies, seed) if out is not None else {}
     total = len(policies) * len(protocol.densities) * protocol.trials
     bar = tqdm(total=total, unit="trial", desc="evaluate", disable=not progress, dynamic_ncols=True)
     summaries: dict[str, dict[str, dict]] = {}
@@ -198,6 +218,14 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
         summaries[policy.name], records[policy.name] = {}, {}
         for density in protocol.densities:
             key = density_key(density)
+            movable = protocol.obstacle_mode == "movable" and density > 0
+            log_path = None if trajectory_dir is None else Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
+            if (policy.name, key) in done and (log_path is None or log_path.is_file()):
+                _, rec = cells.read_cell(done[(policy.name, key)])
+                records[policy.name][key] = rec
+                summaries[policy.name][key] = summarize(rec, protocol.track_length, movable=movable)
+                bar.update(len(rec))
+                continue
             bar.set_postfix_str(f"{policy.name} ρ={key}")
             env = make_eval_env(policy, protocol, density, min(num_envs, protocol.trials), nthread, seed)
             recorder = None
@@ -210,11 +238,14 @@ def evaluate(policies: list[EvalPolicy], protocol: Protocol = Protocol(), *, num
             finally:
                 env.close()
             records[policy.name][key] = rec
-            summaries[policy.name][key] = summarize(rec, protocol.track_length)
+            summaries[policy.name][key] = summarize(rec, protocol.track_length, movable=movable)
             if recorder is not None:
-                path = Path(trajectory_dir) / f"{slug(policy.name)}_rho{key}.npz"
-                recorder.save(path, policy=policy.name, source=policy.source, density=float(density),
+                recorder.save(log_path, policy=policy.name, source=policy.source, density=float(density),
                               protocol=asdict(protocol), trials=rec.as_dict(), outcomes=list(OUTCOMES))
+            if out is not None:
+                cells.write_cell(out, policy, density, protocol, seed, min(num_envs, protocol.trials), rec)
+            if on_cell is not None:
+                on_cell(Evaluation(protocol, summaries, records))
     bar.close()
     return Evaluation(protocol, summaries, records)
 

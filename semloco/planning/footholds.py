@@ -10,15 +10,26 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import torch
 
-from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE, wrap_angle
+from semloco.geometry import (
+    MAP_RESOLUTION,
+    MAP_SHAPE,
+    MAP_X_RANGE,
+    MAP_Y_RANGE,
+    world_to_heading,
+    wrap_angle,
+)
 from semloco.robot import FOOT_RADIUS, LEG_SIGN_Y, NUM_LEGS
 
-DEFAULT_GRID_SIZE = 9
+if TYPE_CHECKING:
+    from semloco.planning.reach import ReachTable
+
+DEFAULT_GRID_SIZE = 13
 DEFAULT_RESOLUTION = 0.02
+DEFAULT_SAFETY_MARGIN = 0.028
 DEFAULT_W_X_FORWARD = 1.0
 DEFAULT_W_X_BACKWARD = 0.5
 DEFAULT_W_Y = 10.0
@@ -33,8 +44,23 @@ class FootholdSearch(NamedTuple):
     cost: torch.Tensor
     """``[..., 4]`` its cost J (directional deviation + collision penalty)."""
     safe: torch.Tensor
-    """``[..., 4]`` bool, the chosen foothold is collision-free (False iff every candidate
-    collides, as long as ``w_collision`` exceeds the largest directional cost on the grid)."""
+    """``[..., 4]`` bool, the chosen foothold is collision-free and reachable (False iff every
+    candidate collides or is out of the leg's reach, as long as ``w_collision`` exceeds the
+    largest directional cost on the grid)."""
+
+
+class ReachCheck(NamedTuple):
+    """The reachability veto of a search: candidates a leg cannot reach are never chosen while a
+    reachable one exists (:mod:`semloco.planning.reach`)."""
+
+    table: "ReachTable"
+    """Reachable-region table per leg (:func:`semloco.planning.reach.load_reach_table`)."""
+    base_height: torch.Tensor | float
+    """Base height above the floor at touchdown (and lift-off), scalar, ``[...]`` or ``[..., 4]`` (m)."""
+    liftoff_pose: torch.Tensor | None = None
+    """Pose ``(x, y, yaw)`` of the base at the foot's lift-off, in the heading frame of its touchdown
+    pose, ``[..., 3]`` or ``[..., 4, 3]``: the candidate must stay reachable through the stance.
+    ``None`` checks the touchdown only."""
 
 
 # ---------------------------------------------------------------------------- Raibert heuristic
@@ -55,6 +81,7 @@ def raibert_footholds(nominal_xy: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"command must have shape [..., 3], got {tuple(command.shape)}")
     frequency = torch.as_tensor(frequency, dtype=nominal_xy.dtype, device=nominal_xy.device)
     duty = torch.as_tensor(duty, dtype=nominal_xy.dtype, device=nominal_xy.device)
+    _check_finite(nominal_xy=nominal_xy, command=command, frequency=frequency, duty=duty)
     if bool((frequency <= 0).any()):
         raise ValueError("frequency must be > 0")
     if bool(((duty <= 0) | (duty >= 1)).any()):
@@ -86,6 +113,7 @@ def predict_base_pose(base_pose: torch.Tensor, command: torch.Tensor,
         raise ValueError(f"base_pose and command must have shape [..., 3], got "
                          f"{tuple(base_pose.shape)} and {tuple(command.shape)}")
     tau = torch.as_tensor(duration, dtype=base_pose.dtype, device=base_pose.device)
+    _check_finite(base_pose=base_pose, command=command, duration=tau)
     vx, vy, wz = command.unbind(-1)
     theta = wz * tau
     along = tau * torch.sinc(theta / torch.pi)                         # ∫ cos(ω t) dt
@@ -112,6 +140,7 @@ def box_collisions(points_xy: torch.Tensor, boxes: torch.Tensor, box_valid: torc
     _check_boxes(boxes, box_valid)
     if points_xy.shape[-1:] != (2,):
         raise ValueError(f"points_xy must have shape [..., P, 2], got {tuple(points_xy.shape)}")
+    _check_finite(points_xy=points_xy, foot_radius=torch.as_tensor(float(foot_radius)))
     x = points_xy[..., :, None, 0]
     y = points_xy[..., :, None, 1]
     b = boxes[..., None, :, :]
@@ -137,8 +166,9 @@ def map_collisions(points_xy: torch.Tensor, grid_map: torch.Tensor, threshold: f
     if points_xy.shape[-1:] != (2,) or points_xy.shape[:-2] != grid_map.shape[:-2]:
         raise ValueError(f"points_xy must have shape [..., P, 2] with the batch of grid_map "
                          f"{tuple(grid_map.shape[:-2])}, got {tuple(points_xy.shape)}")
-    if not foot_radius >= 0:
-        raise ValueError(f"foot_radius must be >= 0, got {foot_radius}")
+    if not (math.isfinite(foot_radius) and foot_radius >= 0):
+        raise ValueError(f"foot_radius must be a finite value >= 0, got {foot_radius}")
+    _check_finite(points_xy=points_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)))
     batch = grid_map.shape[:-2]
     maps = grid_map.reshape(-1, *MAP_SHAPE)
     pts = points_xy.reshape(maps.shape[0], -1, 2)
@@ -178,6 +208,57 @@ def elevation_above_ground(elevation: torch.Tensor) -> torch.Tensor:
     """
     ground = elevation.flatten(-2).median(dim=-1).values
     return elevation - ground[..., None, None]
+
+
+def corridor_height(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tensor, height: torch.Tensor,
+                    box_valid: torch.Tensor, radius: float = FOOT_RADIUS) -> torch.Tensor:
+    """Height of the tallest box a foot would pass over on the straight line from ``start_xy`` to
+    ``end_xy`` (its swing), 0 where the corridor is clear: what a swing has to clear.
+
+    A box counts when its footprint, grown by ``radius`` on every side, meets the segment (slab
+    test, boundary included). ``start_xy``, ``end_xy`` ``[..., L, 2]`` world (m); ``boxes [..., K, 4]``
+    world footprints, ``height``, ``box_valid [..., K]`` → ``[..., L]`` (m).
+    """
+    _check_boxes(boxes, box_valid)
+    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
+        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
+                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
+    if height.shape != box_valid.shape:
+        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
+    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
+    a = start_xy[..., :, None, :]                                                  # [..., L, 1, 2]
+    d = (end_xy - start_xy)[..., :, None, :]
+    b = boxes[..., None, :, :].to(start_xy.dtype)                                  # [..., 1, K, 4]
+    hit = _segments_meet_boxes(a, d, b[..., :2] - radius, b[..., 2:] + radius)
+    crossed = hit & box_valid[..., None, :].bool()                                 # [..., L, K]
+    tall = torch.where(crossed, height[..., None, :].to(start_xy.dtype), torch.zeros((), dtype=start_xy.dtype))
+    return tall.amax(-1) if tall.shape[-1] else torch.zeros(tall.shape[:-1], dtype=start_xy.dtype)
+
+
+def _segments_meet_boxes(a: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Whether segments ``a + t·d``, ``t ∈ [0, 1]``, meet boxes ``[lo, hi]`` (slab test, boundary
+    included); every argument ``[..., 2]``, broadcast → ``[...]``."""
+    parallel = d.abs() < 1e-12
+    inside = (a >= lo) & (a <= hi)
+    safe_d = torch.where(parallel, torch.ones_like(d), d)
+    t1, t2 = (lo - a) / safe_d, (hi - a) / safe_d
+    inf = torch.full_like(t1, torch.inf)
+    t_lo = torch.where(parallel, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
+    t_hi = torch.where(parallel, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    return t_lo.amax(-1).clamp_min(0.0) <= t_hi.amin(-1).clamp_max(1.0)
+
+
+class SwingCheck(NamedTuple):
+    """The swing veto of a search: a candidate whose straight swing from where the foot lifts off
+    passes over a box taller than ``step_height`` counts as colliding (the foot would have to
+    step over it, higher than the gait lifts)."""
+
+    start_xy: torch.Tensor
+    """``[..., 4, 2]`` world point each foot swings from (its lift-off) (m)."""
+    height: torch.Tensor
+    """``[..., K]`` box tops above the floor (m), for the boxes of the search."""
+    step_height: float
+    """Boxes up to this tall (m) are stepped over; taller ones must not lie on the swing's way."""
 
 
 # ---------------------------------------------------------------------------- grid search
@@ -247,7 +328,8 @@ def _table(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, d
                             float(w_y), float(w_collision), dtype, device)
 
 
-def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius):
+def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius,
+                margin=0.0):
     if isinstance(grid_size, bool) or not isinstance(grid_size, int):
         raise ValueError(f"grid_size must be an odd int >= 1, got {grid_size!r}")
     if grid_size < 1 or grid_size % 2 == 0:
@@ -261,6 +343,8 @@ def _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collisi
             raise ValueError(f"{name} must be a finite value >= 0, got {value}")
     if not (math.isfinite(foot_radius) and foot_radius >= 0):
         raise ValueError(f"foot_radius must be a finite value >= 0 (m), got {foot_radius}")
+    if not (math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a finite value >= 0 (m), got {margin}")
 
 
 def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -274,17 +358,80 @@ def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Ten
 
 
 def _select(raibert: torch.Tensor, table: _CandidateTable, collision: torch.Tensor,
-            batch: torch.Size) -> FootholdSearch:
-    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order."""
-    key = collision * table.key_delta + table.key_free                            # [B, 4, C]
-    leg_start = torch.arange(0, 2 * NUM_LEGS * table.offsets.shape[0], 2 * table.offsets.shape[0],
-                             device=raibert.device)
-    best = (key.amin(dim=-1) + leg_start).view(-1)                                # [B·4]
+            batch: torch.Size, unreachable: torch.Tensor | None = None, w_collision: float = 0.0,
+            blocked: torch.Tensor | None = None) -> FootholdSearch:
+    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order.
+
+    Candidates rank in tiers, each tier by J and the tie-breaks: free ones, then free ones whose
+    swing is ``blocked [B, 4, C]``, then colliding ones; candidates ``unreachable [B, 4, C]`` come
+    after every reachable one. A blocked or unreachable choice costs ``w_collision`` more than its
+    J, and only a first-tier choice is safe."""
+    outcomes = 2 * table.offsets.shape[0]
+    tier = 2 * collision.to(torch.int32)
+    if blocked is not None:
+        tier = tier + blocked.to(torch.int32)
+    if unreachable is not None:
+        tier = tier + 4 * unreachable.to(torch.int32)
+    key = collision * table.key_delta + table.key_free + tier * outcomes            # [B, 4, C]
+    leg_start = torch.arange(0, NUM_LEGS * outcomes, outcomes, device=raibert.device)
+    raw = key.amin(dim=-1)                                                        # [B, 4]
+    best = (raw % outcomes + leg_start).view(-1)                                  # [B·4]
+    chosen_tier = (raw // outcomes).view(-1)
+    flagged = (chosen_tier % 2 == 1) | (chosen_tier >= 4)                         # blocked or out of reach
     target = raibert + table.offsets[table.by_key_grid[best]].view(-1, NUM_LEGS, 2)
-    cost = table.by_key_cost[best]
-    safe = ~table.by_key_collides[best]
+    cost = table.by_key_cost[best] + flagged * w_collision
+    safe = ~table.by_key_collides[best] & ~flagged
     return FootholdSearch(target.reshape(*batch, NUM_LEGS, 2), cost.reshape(*batch, NUM_LEGS),
                           safe.reshape(*batch, NUM_LEGS))
+
+
+def _unreachable(raibert: torch.Tensor, offsets: torch.Tensor, reach: ReachCheck | None,
+                 batch: torch.Size) -> torch.Tensor | None:
+    """``[B, 4, C]`` bool: candidates ``raibert [B, 4, 2] + offsets [C, 2]`` (heading frame of each
+    leg's pose) that the leg cannot reach at touchdown or, when given, at lift-off."""
+    if reach is None:
+        return None
+    if not isinstance(reach, ReachCheck):
+        raise ValueError(f"reach must be a ReachCheck or None, got {type(reach).__name__}")
+    num = raibert.shape[0]
+    height = torch.as_tensor(reach.base_height, dtype=raibert.dtype, device=raibert.device)
+    if height.shape not in ((), batch, (*batch, NUM_LEGS)):
+        raise ValueError(f"reach.base_height must be a scalar or have shape {tuple(batch)} or "
+                         f"{(*batch, NUM_LEGS)}, got {tuple(height.shape)}")
+    height = (height[..., None] if height.shape == batch else height).expand(*batch, NUM_LEGS)
+    _check_finite(**{"reach.base_height": height})
+    height = height.reshape(num, NUM_LEGS)
+    candidates = raibert[:, :, None, :] + offsets                                 # [B, 4, C, 2]
+    out = ~reach.table.lookup(candidates, height)
+    if reach.liftoff_pose is not None:
+        lift = _per_leg_pose("reach.liftoff_pose", reach.liftoff_pose.to(raibert.dtype), batch)
+        _check_finite(**{"reach.liftoff_pose": lift})
+        out |= ~reach.table.lookup(world_to_heading(candidates, lift), height)
+    return out
+
+
+def reach_vetoes(raibert_xy: torch.Tensor, reach: ReachCheck, *, grid_size: int = DEFAULT_GRID_SIZE,
+                 resolution: float = DEFAULT_RESOLUTION) -> torch.Tensor:
+    """The reachability veto of a search, ``[..., 4, M·M]`` bool (grid order): which candidates
+    around ``raibert_xy [..., 4, 2]`` the legs cannot reach (:class:`ReachCheck`). It does not depend
+    on the pose or the obstacles; pass it to the searches as ``vetoed``."""
+    _check_legs_xy("raibert_xy", raibert_xy)
+    batch = raibert_xy.shape[:-2]
+    offsets = _table(grid_size, resolution, 0.0, 0.0, 0.0, 0.0, raibert_xy.dtype, raibert_xy.device).offsets
+    raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
+    return _unreachable(raibert, offsets, reach, batch).reshape(*batch, NUM_LEGS, -1)
+
+
+def _vetoes(raibert, table, reach, vetoed, batch):
+    """``[B, 4, C]`` veto from a precomputed mask or a :class:`ReachCheck` (not both), or None."""
+    if vetoed is None:
+        return _unreachable(raibert, table.offsets, reach, batch)
+    if reach is not None:
+        raise ValueError("give reach or vetoed, not both")
+    if vetoed.shape != (*batch, NUM_LEGS, table.offsets.shape[0]) or vetoed.dtype != torch.bool:
+        raise ValueError(f"vetoed must be a bool tensor of shape {(*batch, NUM_LEGS, table.offsets.shape[0])}, "
+                         f"got {vetoed.dtype} {tuple(vetoed.shape)}")
+    return vetoed.reshape(raibert.shape[0], NUM_LEGS, -1)
 
 
 def _grid_world(pose: torch.Tensor, raibert: torch.Tensor
@@ -314,15 +461,25 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                      w_x_forward: float = DEFAULT_W_X_FORWARD,
                      w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                      w_collision: float = DEFAULT_W_COLLISION, foot_radius: float = FOOT_RADIUS,
+                     margin: float = DEFAULT_SAFETY_MARGIN, reach: ReachCheck | None = None,
+                     swing: SwingCheck | None = None, vetoed: torch.Tensor | None = None,
                      method: Literal["auto", "culled", "dense"] = "auto") -> FootholdSearch:
     """Refine Raibert footholds by an M×M grid search against world obstacle boxes.
 
     Each leg's candidates are ``P + (a·r, b·r)``, ``a, b ∈ {-(M-1)/2 … (M-1)/2}``, in the heading
     frame of ``base_pose``; each is moved to the world and tested against the valid boxes dilated
-    by ``foot_radius`` (boundary included). Cost
+    by ``foot_radius + margin`` (boundary included). Cost
     ``J = w_x⁺·max(Δx, 0) + w_x⁻·max(-Δx, 0) + w_y·|Δy| + w_col·collision``; the argmin wins. Ties
     go to a collision-free candidate, then to the one nearest the Raibert point, then to the
-    outward lateral step, then to the backward one.
+    outward lateral step, then to the backward one. With ``reach``, candidates the leg cannot reach
+    are vetoed: ranked after every reachable candidate, colliding or not. With ``swing``, a
+    candidate whose straight swing from the foot's lift-off point passes over a box taller than
+    ``swing.step_height`` (grown by the foot radius) ranks after every free candidate and before
+    every colliding one (better a high step than a step on the box); either veto makes it unsafe.
+
+    Because every step away from the Raibert point costs, the argmin of an avoidance lands on the
+    dilated boundary: ``margin`` is the room left for the tracking error of whoever steps there
+    (a target chosen safe lies at least ``foot_radius + margin`` from every box).
 
     Args:
         raibert_xy: ``[..., 4, 2]`` Raibert footholds, heading frame (m).
@@ -330,6 +487,13 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
             one pose per leg (e.g. each foot's predicted touchdown pose).
         boxes: ``[..., K, 4]`` world AABBs ``(x_min, y_min, x_max, y_max)`` (m).
         box_valid: ``[..., K]`` bool.
+        foot_radius, margin: the boxes are dilated by their sum (m).
+        reach: the reachability veto (:class:`ReachCheck`), or None.
+        swing: the swing veto (:class:`SwingCheck`), or None.
+        vetoed: ``[..., 4, M·M]`` bool, the reachability veto computed beforehand by
+            :func:`reach_vetoes` (it depends on the Raibert points and the gait only, not on the
+            pose or the obstacles, so a caller can keep it while they stay the same); instead of
+            ``reach``.
         method: ``"culled"`` tests only the boxes near each leg's grid, one interval per grid
             row (fast for many envs); ``"dense"`` tests every candidate against every box (the
             reference, and faster for a handful of envs); ``"auto"`` picks by size. All exact.
@@ -338,7 +502,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         :class:`FootholdSearch` with ``target [..., 4, 2]`` (heading frame of the leg's pose),
         ``cost [..., 4]``, ``safe [..., 4]``.
     """
-    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius)
+    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius, margin)
     _check_legs_xy("raibert_xy", raibert_xy)
     batch = raibert_xy.shape[:-2]
     _check_boxes(boxes, box_valid)
@@ -347,6 +511,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
                          f"batch shape {tuple(batch)}")
     if method not in ("auto", "culled", "dense"):
         raise ValueError(f"method must be 'auto', 'culled' or 'dense', got {method!r}")
+    _check_finite(raibert_xy=raibert_xy, base_pose=base_pose)
     dtype, device = raibert_xy.dtype, raibert_xy.device
     pose = _per_leg_pose("base_pose", base_pose.to(dtype), batch)
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
@@ -358,19 +523,62 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         tests = raibert.shape[0] * NUM_LEGS * grid_size**2 * flat_boxes.shape[1]
         method = "dense" if tests < _DENSE_BELOW else "culled"
     num_boxes = flat_boxes.shape[1]
+    dilation = foot_radius + margin
     if method == "dense":
         def collide(e):
             world = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
-            hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], foot_radius)
+            hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], dilation)
             return hit.view(-1, NUM_LEGS, grid_size**2)
         per_env, budget = NUM_LEGS * grid_size**2 * num_boxes, _DENSE_CHUNK
     else:
         def collide(e):
             return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
-                                          foot_radius, grid_size, resolution)
+                                          dilation, grid_size, resolution)
         per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
     collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
-    return _select(raibert, table, collision, batch)
+    blocked = (None if swing is None else
+               _swing_blocked(centre, c, s, table.offsets, swing, flat_boxes, valid, batch, foot_radius))
+    unreachable = _vetoes(raibert, table, reach, vetoed, batch)
+    return _select(raibert, table, collision, batch, unreachable, w_collision, blocked)
+
+
+def _swing_blocked(centre, c, s, offsets, swing: SwingCheck, boxes, valid, batch, radius) -> torch.Tensor:
+    """``[B, 4, C]`` bool: candidates whose straight swing from ``swing.start_xy`` meets a valid box
+    taller than ``swing.step_height`` grown by ``radius``. Only (leg, box) pairs whose boxes
+    overlap the region the leg's swings can cover are tested."""
+    if not isinstance(swing, SwingCheck):
+        raise ValueError(f"swing must be a SwingCheck or None, got {type(swing).__name__}")
+    num, k = boxes.shape[:2]
+    start = swing.start_xy.to(centre.dtype)
+    if start.shape != (*batch, NUM_LEGS, 2):
+        raise ValueError(f"swing.start_xy must have shape {(*batch, NUM_LEGS, 2)}, got {tuple(start.shape)}")
+    height = swing.height.to(centre.dtype)
+    if height.shape != (*batch, k):
+        raise ValueError(f"swing.height must have shape {(*batch, k)}, got {tuple(height.shape)}")
+    if not (math.isfinite(swing.step_height) and swing.step_height >= 0):
+        raise ValueError(f"swing.step_height must be a finite value >= 0 (m), got {swing.step_height}")
+    _check_finite(**{"swing.start_xy": start})
+    start = start.reshape(num, NUM_LEGS, 2)
+    tall = valid & (height.reshape(num, k) > swing.step_height)
+    blocked = torch.zeros(num * NUM_LEGS, offsets.shape[0], dtype=torch.bool, device=centre.device)
+    if not bool(tall.any()):
+        return blocked.view(num, NUM_LEGS, -1)
+    half = offsets.abs().amax()
+    extent = (half * (c.abs() + s.abs()))[..., None]                                 # [B, 4, 1]
+    lo = torch.minimum(start, centre - extent)                                       # [B, 4, 2]
+    hi = torch.maximum(start, centre + extent)
+    grown = boxes + boxes.new_tensor([-radius, -radius, radius, radius])
+    g = grown[:, None]                                                               # [B, 1, K, 4]
+    near = ((g[..., 0] <= hi[..., 0, None]) & (g[..., 2] >= lo[..., 0, None])
+            & (g[..., 1] <= hi[..., 1, None]) & (g[..., 3] >= lo[..., 1, None]) & tall[:, None, :])
+    leg_row, box = near.view(num * NUM_LEGS, k).nonzero(as_tuple=True)
+    if leg_row.numel():
+        ends = _offsets_to_world(centre, c, s, offsets).view(num * NUM_LEGS, -1, 2)[leg_row]   # [P, C, 2]
+        a = start.view(-1, 2)[leg_row][:, None, :]                                             # [P, 1, 2]
+        pair = grown.view(-1, 4)[(leg_row // NUM_LEGS) * k + box][:, None, :]                  # [P, 1, 4]
+        hit = _segments_meet_boxes(a, ends - a, pair[..., :2], pair[..., 2:])                  # [P, C]
+        blocked.index_put_((leg_row,), hit, accumulate=True)           # OR over the boxes of a leg
+    return blocked.view(num, NUM_LEGS, -1)
 
 
 # Elements of the largest temporary per chunk of envs, measured on a 2-core CPU: the map
@@ -459,7 +667,8 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
                             w_x_forward: float = DEFAULT_W_X_FORWARD,
                             w_x_backward: float = DEFAULT_W_X_BACKWARD, w_y: float = DEFAULT_W_Y,
                             w_collision: float = DEFAULT_W_COLLISION,
-                            foot_radius: float = FOOT_RADIUS) -> FootholdSearch:
+                            foot_radius: float = FOOT_RADIUS, margin: float = DEFAULT_SAFETY_MARGIN,
+                            reach: ReachCheck | None = None, vetoed: torch.Tensor | None = None) -> FootholdSearch:
     """The grid search of :func:`search_footholds` against a map instead of boxes.
 
     Cells with ``grid_map > threshold`` are obstacles (see :func:`map_collisions`): pass the
@@ -473,16 +682,21 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
         frame_pose: pose of F relative to the map frame, ``[..., 3]`` or ``[..., 4, 3]`` (e.g. each
             foot's predicted touchdown pose in the current heading frame); ``None``: F is the map
             frame.
+        foot_radius, margin: obstacle cells are dilated by their sum (m).
+        reach: the reachability veto (:class:`ReachCheck`, poses relative to F), or None.
+        vetoed: the same veto computed beforehand (:func:`reach_vetoes`), instead of ``reach``.
 
     Returns:
         :class:`FootholdSearch`, target in frame F.
     """
-    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius)
+    _check_grid(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, foot_radius, margin)
     _check_legs_xy("raibert_xy", raibert_xy)
     batch = raibert_xy.shape[:-2]
     if grid_map.shape != (*batch, *MAP_SHAPE):
         raise ValueError(f"grid_map must have shape {(*batch, *MAP_SHAPE)} to match raibert_xy, "
                          f"got {tuple(grid_map.shape)}")
+    _check_finite(raibert_xy=raibert_xy, grid_map=grid_map, threshold=torch.as_tensor(float(threshold)),
+                  **({} if frame_pose is None else {"frame_pose": frame_pose}))
     dtype, device = raibert_xy.dtype, raibert_xy.device
     raibert = raibert_xy.reshape(-1, NUM_LEGS, 2)
     if frame_pose is None:
@@ -500,11 +714,12 @@ def search_footholds_on_map(raibert_xy: torch.Tensor, grid_map: torch.Tensor, *,
     def collide(e):
         cells = _offsets_to_world(centre_cells[e], c[e], s[e], offsets_cells)    # [b, 4, C, 2]
         hit = _map_hits(cells[..., 0].flatten(1), cells[..., 1].flatten(1), maps[e], threshold,
-                        foot_radius)
+                        foot_radius + margin)
         return hit.view(-1, NUM_LEGS, grid_size**2)
 
     collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2, _MAP_CHUNK)
-    return _select(raibert, table, collision, batch)
+    unreachable = _vetoes(raibert, table, reach, vetoed, batch)
+    return _select(raibert, table, collision, batch, unreachable, w_collision)
 
 
 # ---------------------------------------------------------------------------- input checks
@@ -524,3 +739,26 @@ def _check_boxes(boxes: torch.Tensor, box_valid: torch.Tensor) -> None:
                          f"got {tuple(box_valid.shape)}")
     if box_valid.dtype != torch.bool:
         raise ValueError(f"box_valid must be a bool tensor, got {box_valid.dtype}")
+    # Only valid slots must hold finite boxes; unused slots may carry anything (as in sample_maps).
+    # One reduction when every slot is finite (the usual case); the exact test only otherwise.
+    if boxes.numel() and not math.isfinite(float(boxes.sum())):
+        bad = box_valid & ~torch.isfinite(boxes).all(-1)
+    else:
+        bad = None
+    if bad is not None and bool(bad.any()):
+        index = tuple(bad.nonzero()[0].tolist())
+        raise ValueError(f"boxes holds NaN or inf values in a valid slot (index {index}: "
+                         f"{boxes[index].tolist()})")
+
+
+def _check_finite(**tensors: torch.Tensor) -> None:
+    """``ValueError`` naming the first argument holding NaN or inf (a NaN pose or target would
+    otherwise compare as collision-free and be called safe)."""
+    for name, t in tensors.items():
+        t = torch.as_tensor(t)
+        # One reduction per tensor; a non-finite sum (NaN, inf, or an overflow) gets the exact test.
+        if t.is_floating_point() and t.numel() and not math.isfinite(float(t.sum())):
+            where = (~torch.isfinite(t)).nonzero()
+            if where.numel() or t.ndim == 0:
+                first = tuple(where[0].tolist()) if where.numel() else ()
+                raise ValueError(f"{name} holds NaN or inf values (first at index {first})")

@@ -7,6 +7,7 @@ Both transforms keep per-env state and reset it per env on partial resets (``"_r
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -20,14 +21,18 @@ from semloco.geometry import MAP_SHAPE, heading_to_world, rotate_2d, world_to_he
 from semloco.planning.footholds import (
     DEFAULT_GRID_SIZE,
     DEFAULT_RESOLUTION,
+    DEFAULT_SAFETY_MARGIN,
     DEFAULT_W_COLLISION,
     DEFAULT_W_X_BACKWARD,
     DEFAULT_W_X_FORWARD,
     DEFAULT_W_Y,
+    ReachCheck,
+    SwingCheck,
     _check_grid,
     elevation_above_ground,
     predict_base_pose,
     raibert_footholds,
+    reach_vetoes,
     search_footholds,
     search_footholds_on_map,
 )
@@ -51,6 +56,7 @@ from semloco.planning.gait import (
     swing_progress,
     time_to_touchdown,
 )
+from semloco.planning.reach import load_reach_table
 from semloco.robot import FOOT_RADIUS, NUM_LEGS, POLICY_DT
 
 _SAMPLED_FIELDS = ("base_height", "swing_height", "frequency", "duty", "stance_width", "stance_length")
@@ -203,7 +209,8 @@ class FootholdPlannerConfig:
     """Configuration of :class:`FootholdPlanner` (weights of J, grid, obstacle source, holding)."""
 
     grid_size: int = DEFAULT_GRID_SIZE
-    """Candidates per side M (odd). 9 × 0.02 m spans ±0.08 m around the Raibert point."""
+    """Candidates per side M (odd). 13 × 0.02 m spans ±0.12 m around the Raibert point (chosen
+    with the margin by ``analysis/planner_margin.py``, ``docs/planning.md``)."""
     resolution: float = DEFAULT_RESOLUTION
     """Candidate spacing (m)."""
     w_x_forward: float = DEFAULT_W_X_FORWARD
@@ -211,7 +218,20 @@ class FootholdPlannerConfig:
     w_y: float = DEFAULT_W_Y
     w_collision: float = DEFAULT_W_COLLISION
     foot_radius: float = FOOT_RADIUS
-    """Dilation of every obstacle (m)."""
+    """Foot radius (m): every obstacle is dilated by it plus ``safety_margin``."""
+    safety_margin: float = DEFAULT_SAFETY_MARGIN
+    """Room for tracking error beyond the foot radius (m): a safe target lies at least
+    ``foot_radius + safety_margin`` from every obstacle (the argmin of J sits on that boundary)."""
+    step_height: float | None = None
+    """Boxes taller than this (m) should not lie on a swing's straight way from its lift-off to the
+    candidate (``footholds.SwingCheck``): the foot would have to clear them higher than the gait
+    lifts. ``None`` (the default) checks landing points only, as the paper's planner does: the
+    veto lowered the planned walk's C by under a point and cost it successes (``docs/planning.md``).
+    Box obstacles only."""
+    reach_veto: bool = True
+    """Never choose a candidate the leg cannot reach, at touchdown (base at the behaviour's
+    height, level) or at lift-off (after the stance time at the command): the reachable-region
+    table of :mod:`semloco.planning.reach`."""
     source: Literal["boxes", "semantic_map", "elevation_map"] = "boxes"
     """Obstacles from ``keys.OBSTACLE_AABB`` (simulation truth), or from ``keys.MAPS``: the
     semantic channel (what a deployed robot has) or the elevation channel (the ablation)."""
@@ -231,18 +251,30 @@ class FootholdPlannerConfig:
 
     def __post_init__(self):
         _check_grid(self.grid_size, self.resolution, self.w_x_forward, self.w_x_backward,
-                    self.w_y, self.w_collision, self.foot_radius)
+                    self.w_y, self.w_collision, self.foot_radius, self.safety_margin)
         if self.source not in ("boxes", "semantic_map", "elevation_map"):
             raise ValueError(f"source must be 'boxes', 'semantic_map' or 'elevation_map', "
                              f"got {self.source!r}")
         if not 0.0 < self.freeze_progress <= 1.0:
             raise ValueError(f"freeze_progress must lie in (0, 1], got {self.freeze_progress}")
+        if self.step_height is not None and not (math.isfinite(self.step_height) and self.step_height >= 0):
+            raise ValueError(f"step_height must be None or a finite value >= 0 (m), got {self.step_height}")
 
     def search_kwargs(self) -> dict:
         """Keyword arguments shared by the two search functions."""
         names = ("grid_size", "resolution", "w_x_forward", "w_x_backward", "w_y", "w_collision",
                  "foot_radius")
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        return {**kwargs, "margin": self.safety_margin}
+
+    def reach_check(self, base_height: torch.Tensor, command: torch.Tensor,
+                    stance_time: torch.Tensor) -> ReachCheck | None:
+        """The search's reachability veto (None when ``reach_veto`` is off): touchdown at
+        ``base_height [...]``, lift-off after ``command [..., 3]`` for ``stance_time [...]`` (s)."""
+        if not self.reach_veto:
+            return None
+        liftoff = predict_base_pose(torch.zeros_like(command), command, stance_time)
+        return ReachCheck(load_reach_table(), base_height, liftoff)
 
 
 class FootholdPlanner(Transform):
@@ -252,7 +284,9 @@ class FootholdPlanner(Transform):
     ``keys.FOOT_SWING``, ``keys.SWING_PROGRESS [N, 4]``, ``keys.BASE_POSE [N, 3]`` and either
     ``keys.OBSTACLE_AABB [N, K, 4]`` + ``keys.OBSTACLE_VALID [N, K]`` or ``keys.MAPS
     [N, 2, 30, 24]`` (with ``keys.MAP_POSE [N, 3]`` when present); writes ``keys.FOOT_TARGET [N, 4, 2]`` (current heading frame),
-    ``keys.FOOT_TARGET_WORLD [N, 4, 2]`` and ``keys.FOOT_TARGET_SAFE [N, 4]`` bool.
+    ``keys.FOOT_TARGET_WORLD [N, 4, 2]``, ``keys.FOOT_TARGET_SAFE [N, 4]`` bool and
+    ``keys.FOOT_RAIBERT_WORLD [N, 4, 2]``, the Raibert point each target was searched around
+    (their distance is how far the planner moved the foothold to avoid something).
 
     Obstacles are fixed in the world while the base moves during a swing, so each foot is planned
     at its predicted touchdown pose and the target is kept in the world frame: a swing foot is
@@ -275,15 +309,24 @@ class FootholdPlanner(Transform):
         super().__init__(
             in_keys=[keys.COMMAND, keys.BEHAVIOUR, keys.FOOT_PHASE, keys.FOOT_SWING,
                      keys.SWING_PROGRESS, keys.BASE_POSE, *obstacle_keys],
-            out_keys=[keys.FOOT_TARGET, keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE],
+            out_keys=[keys.FOOT_TARGET, keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE,
+                      keys.FOOT_RAIBERT_WORLD],
         )
         self.config = config
         self.register_buffer("_target_world", None)   # [*batch, 4, 2]
         self.register_buffer("_safe", None)           # [*batch, 4]
+        self.register_buffer("_raibert_world", None)  # [*batch, 4, 2]
+        self.register_buffer("_liftoff", None)        # [*batch, 4, 2] world, where each swing began
+        self._veto_key: torch.Tensor | None = None      # [*batch, 3 + 9] command and gait of the cached veto
+        self._veto: torch.Tensor | None = None          # [*batch, 4, M·M]
+        self.register_buffer("_was_swing", None)      # [*batch, 4]
 
     # -- planning
-    def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fresh world targets ``[*batch, 4, 2]`` and safe flags ``[*batch, 4]`` for every foot."""
+    def plan(self, tensordict: TensorDictBase, liftoff_xy: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Fresh world targets ``[*batch, 4, 2]``, safe flags ``[*batch, 4]`` and the world Raibert
+        points ``[*batch, 4, 2]`` searched around, for every foot. ``liftoff_xy [*batch, 4, 2]``
+        (world) is where each foot's swing starts, for the swing veto; default where the feet are."""
         cfg = self.config
         base_pose = _get(tensordict, keys.BASE_POSE)
         command = _get(tensordict, keys.COMMAND).to(base_pose.dtype)
@@ -296,11 +339,18 @@ class FootholdPlanner(Transform):
         else:
             horizon = torch.zeros(raibert.shape[:-1], dtype=base_pose.dtype, device=base_pose.device)
         touchdown = predict_base_pose(base_pose[..., None, :], command[..., None, :], horizon)
+        vetoed = self._reach_vetoes(raibert, command, tensordict.get(keys.BEHAVIOUR).to(base_pose.dtype), b)
         if cfg.source == "boxes":
+            swing = None
+            if cfg.step_height is not None and keys.FOOT_POS in tensordict.keys():
+                start = tensordict.get(keys.FOOT_POS)[..., :2] if liftoff_xy is None else liftoff_xy
+                swing = SwingCheck(start.to(base_pose.dtype), _get(tensordict, keys.OBSTACLE_HEIGHT),
+                                   cfg.step_height)
             result = search_footholds(raibert, touchdown, _get(tensordict, keys.OBSTACLE_AABB),
-                                      _get(tensordict, keys.OBSTACLE_VALID), **cfg.search_kwargs())
+                                      _get(tensordict, keys.OBSTACLE_VALID), vetoed=vetoed, swing=swing,
+                                      **cfg.search_kwargs())
             world = touchdown[..., :2] + rotate_2d(result.target, touchdown[..., 2])
-            return world, result.safe
+            return world, result.safe, touchdown[..., :2] + rotate_2d(raibert, touchdown[..., 2])
         maps = _get(tensordict, keys.MAPS).to(base_pose.dtype)
         if maps.shape[-3:] != (2, *MAP_SHAPE):
             raise ValueError(f"{keys.MAPS} must have shape [..., 2, {MAP_SHAPE[0]}, {MAP_SHAPE[1]}], "
@@ -315,15 +365,44 @@ class FootholdPlanner(Transform):
         relative = torch.cat([world_to_heading(touchdown[..., :2], map_pose),
                               touchdown[..., 2:] - map_pose[..., None, 2:]], dim=-1)
         result = search_footholds_on_map(raibert, grid_map, threshold=threshold,
-                                         frame_pose=relative, **cfg.search_kwargs())
+                                         frame_pose=relative, vetoed=vetoed, **cfg.search_kwargs())
         in_map_frame = relative[..., :2] + rotate_2d(result.target, relative[..., 2])
-        return heading_to_world(in_map_frame, map_pose), result.safe
+        raibert_map = relative[..., :2] + rotate_2d(raibert, relative[..., 2])
+        return heading_to_world(in_map_frame, map_pose), result.safe, heading_to_world(raibert_map, map_pose)
 
-    def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor):
+    def _reach_vetoes(self, raibert, command, behaviour, b) -> torch.Tensor | None:
+        """The search's reachability veto, recomputed only for the envs whose command or gait
+        (behaviour without the foot clocks) changed since the last call: it depends on nothing
+        else, and commands change once per command period while the veto is the costliest part
+        of a planner step."""
+        if not self.config.reach_veto:
+            return None
+        gait = torch.cat([behaviour[..., :FOOT_CLOCKS_SLICE.start], behaviour[..., FOOT_CLOCKS_SLICE.stop:]], -1)
+        key = torch.cat([command, gait], -1)
+        cached = self._veto_key is not None and self._veto_key.shape == key.shape
+        changed = ~(key == self._veto_key).all(-1) if cached else torch.ones(key.shape[:-1], dtype=torch.bool,
+                                                                           device=key.device)
+        if cached and not changed.any():
+            return self._veto
+        rows = changed.nonzero(as_tuple=True)
+        reach = self.config.reach_check(b.base_height[rows], command[rows], (b.duty / b.frequency)[rows])
+        fresh = reach_vetoes(raibert[rows], reach, grid_size=self.config.grid_size,
+                             resolution=self.config.resolution)
+        if not cached:
+            self._veto = torch.zeros(*key.shape[:-1], NUM_LEGS, fresh.shape[-1], dtype=torch.bool,
+                                     device=key.device)
+        self._veto = self._veto.clone()
+        self._veto[rows] = fresh
+        self._veto_key = key.clone()
+        return self._veto
+
+    def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor,
+               raibert: torch.Tensor):
         base_pose = tensordict.get(keys.BASE_POSE)
         tensordict.set(keys.FOOT_TARGET_WORLD, world.clone())
         tensordict.set(keys.FOOT_TARGET, world_to_heading(world, base_pose))
         tensordict.set(keys.FOOT_TARGET_SAFE, safe.clone())
+        tensordict.set(keys.FOOT_RAIBERT_WORLD, raibert.clone())
         return tensordict
 
     # -- transform hooks
@@ -336,25 +415,40 @@ class FootholdPlanner(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        world, safe = self.plan(tensordict_reset)
+        world, safe, raibert = self.plan(tensordict_reset)
         mask = _reset_mask(tensordict, batch, world.device)
+        feet = tensordict_reset.get(keys.FOOT_POS, None)
         if self._target_world is None or self._target_world.shape[:-2] != batch:
-            self._target_world, self._safe = world, safe
+            self._target_world, self._safe, self._raibert_world = world, safe, raibert
+            self._liftoff = None if feet is None else feet[..., :2].clone()
+            self._was_swing = _get(tensordict_reset, keys.FOOT_SWING).clone()
         else:
+            if feet is not None and self._liftoff is not None:
+                self._liftoff = torch.where(mask[..., None, None], feet[..., :2], self._liftoff)
+            self._was_swing = torch.where(mask[..., None], _get(tensordict_reset, keys.FOOT_SWING),
+                                          self._was_swing)
             self._target_world = torch.where(mask[..., None, None], world, self._target_world)
             self._safe = torch.where(mask[..., None], safe, self._safe)
-        return self._write(tensordict_reset, self._target_world, self._safe)
+            self._raibert_world = torch.where(mask[..., None, None], raibert, self._raibert_world)
+        return self._write(tensordict_reset, self._target_world, self._safe, self._raibert_world)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._target_world is None:
             raise RuntimeError("FootholdPlanner: reset the environment before stepping it")
-        world, safe = self.plan(next_tensordict)
         swing = _get(next_tensordict, keys.FOOT_SWING)
+        feet = next_tensordict.get(keys.FOOT_POS, None)
+        if feet is not None and self._liftoff is not None:
+            # a swing starts where its foot is when the schedule lifts it; stance feet would start
+            # where they stand
+            self._liftoff = torch.where((swing & self._was_swing)[..., None], self._liftoff, feet[..., :2])
+        self._was_swing = swing.clone()
+        world, safe, raibert = self.plan(next_tensordict, self._liftoff)
         late = _get(next_tensordict, keys.SWING_PROGRESS) >= self.config.freeze_progress
         hold = ~swing | late
         self._target_world = torch.where(hold[..., None], self._target_world, world)
         self._safe = torch.where(hold, self._safe, safe)
-        return self._write(next_tensordict, self._target_world, self._safe)
+        self._raibert_world = torch.where(hold[..., None], self._raibert_world, raibert)
+        return self._write(next_tensordict, self._target_world, self._safe, self._raibert_world)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape, device = observation_spec.shape, observation_spec.device
@@ -364,6 +458,8 @@ class FootholdPlanner(Transform):
                                                              device=device, dtype=torch.float32)
         observation_spec[keys.FOOT_TARGET_SAFE] = Binary(n=NUM_LEGS, shape=(*shape, NUM_LEGS),
                                                          device=device, dtype=torch.bool)
+        observation_spec[keys.FOOT_RAIBERT_WORLD] = Unbounded(shape=(*shape, NUM_LEGS, 2),
+                                                              device=device, dtype=torch.float32)
         return observation_spec
 
 

@@ -28,7 +28,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import (ACTOR_IN_KEYS, LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
+from semloco.rl.networks import (LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
                                  make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
@@ -266,7 +266,7 @@ class PPOTrainer:
         self.collector = self._make_collector()
         self._iterator = iter(self.collector)
         self._loss_keys = tuple(dict.fromkeys(
-            list(ACTOR_IN_KEYS) + list(self.value.in_keys) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+            list(self.actor_net.in_keys) + list(self.value.in_keys) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.generator = torch.Generator().manual_seed(task.seed + 17)
@@ -443,7 +443,8 @@ class PPOTrainer:
     def _update_normalizers(self, data: TensorDictBase) -> None:
         a, c = self.actor_net, self.critic_net
         command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
-        a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio))
+        footholds = data[ob.OBS_FOOTHOLDS] if ob.OBS_FOOTHOLDS in a.in_keys else None
+        a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
         c.normalizer.update(c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE]))
 
     # ------------------------------------------------------------------ state
@@ -565,7 +566,6 @@ def velocity_probe(policy, task: TaskConfig, *, command: float = 0.4, seconds: f
     from dataclasses import replace
 
     from semloco.rl.commands import CommandConfig, DensityConfig
-    from semloco.rl.transforms import ObservationConfig
 
     env_cfg = replace(task.env, num_envs=num_envs, seed=seed,
                       density=task.density.maximum if density is None else density, max_density=None)

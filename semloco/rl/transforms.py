@@ -19,7 +19,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from semloco import keys, robot
-from semloco.geometry import MAP_SHAPE
+from semloco.geometry import MAP_SHAPE, world_to_heading
 from semloco.planning.gait import split_behaviour, swing_height_reference, swing_height_reference_strict
 from semloco.rl import observation as ob
 from semloco.rl.commands import DensityConfig, DensityCurriculum, heading_velocity
@@ -51,6 +51,13 @@ class ObservationConfig:
     """Add the noise above (training); False for evaluation and exact tests."""
     blind: bool = False
     """Zero the maps (the blind baseline)."""
+    footholds: bool = False
+    """Also write ``obs_footholds``: each foot's planned target relative to the foot and the safe
+    flags (:data:`semloco.rl.observation.FOOTHOLD_PARTS`), for an actor built with
+    ``NetworkConfig(foothold_inputs=True)``. Off in the paper's observation, which shows the
+    policy the maps only."""
+    foothold_scale: float = 5.0
+    """Scale of the target-minus-foot offsets (m): 0.2 m → 1."""
 
 
 class PolicyObservation(Transform):
@@ -75,6 +82,10 @@ class PolicyObservation(Transform):
                      keys.JOINT_POS, keys.JOINT_VEL, keys.MAPS],
             out_keys=[ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.OBS_MAPS],
         )
+        if config.footholds:
+            self.in_keys = self.in_keys + [keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE, keys.FOOT_POS,
+                                           keys.BASE_POSE]
+            self.out_keys = self.out_keys + [ob.OBS_FOOTHOLDS]
         self.config = config
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.register_buffer("_default", robot.default_joint_pos())
@@ -100,6 +111,12 @@ class PolicyObservation(Transform):
         td.set(ob.OBS_BEHAVIOUR, td.get(keys.BEHAVIOUR).clone())
         td.set(ob.OBS_PROPRIO, proprio)
         td.set(ob.OBS_MAPS, scale_maps(td.get(keys.MAPS), cfg))
+        if cfg.footholds:
+            pose = td.get(keys.BASE_POSE)
+            offset = (world_to_heading(td.get(keys.FOOT_TARGET_WORLD), pose)
+                      - world_to_heading(td.get(keys.FOOT_POS)[..., :2], pose))
+            td.set(ob.OBS_FOOTHOLDS, torch.cat([offset.reshape(n, -1) * cfg.foothold_scale,
+                                                td.get(keys.FOOT_TARGET_SAFE).float()], -1))
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -121,6 +138,8 @@ class PolicyObservation(Transform):
         observation_spec[ob.OBS_BEHAVIOUR] = f(13)
         observation_spec[ob.OBS_PROPRIO] = f(ob.PROPRIO_ENV_DIM)
         observation_spec[ob.OBS_MAPS] = f(2, *MAP_SHAPE)
+        if self.config.footholds:
+            observation_spec[ob.OBS_FOOTHOLDS] = f(ob.FOOTHOLD_DIM)
         return observation_spec
 
 
@@ -180,6 +199,9 @@ class PrivilegedObservation(Transform):
 
 
 # ------------------------------------------------------------------------------ reward
+TOUCHDOWN_AIR_STEPS = 2
+"""A foot lands when it touches the floor after at least this many policy steps without (the
+benchmark's footstep rule, ``min_air_steps``)."""
 REWARD_TERMS = "reward_terms"
 """Nested key under which :class:`MultiplicativeReward` writes every term ``[N, 1]``."""
 
@@ -207,11 +229,22 @@ class MultiplicativeReward(Transform):
         self.register_buffer("_lower", lo)
         self.register_buffer("_upper", hi)
         self.register_buffer("_previous_action", None)
+        self.register_buffer("_air_steps", None)   # [N, 4] steps each foot has been off the floor
         self.nan_counts = {name: 0 for name in config.term_names}
 
-    def context(self, td: TensorDictBase, action: torch.Tensor) -> "_Context":
+    def context(self, td: TensorDictBase, action: torch.Tensor,
+                touchdown: torch.Tensor | None = None) -> "_Context":
         return _Context(td, action, self._previous_action, self._lower, self._upper,
-                        self.config.clearance_margin)
+                        self.config.clearance_margin, touchdown)
+
+    def _touchdown(self, td: TensorDictBase) -> torch.Tensor:
+        """Feet landing on this step, ``[N, 4]`` float, and the air-time update behind it."""
+        contact = td.get(keys.FOOT_CONTACT).bool()
+        if self._air_steps is None or self._air_steps.shape != contact.shape:
+            self._air_steps = torch.zeros(contact.shape, dtype=torch.long)
+        landed = contact & (self._air_steps >= TOUCHDOWN_AIR_STEPS)
+        self._air_steps = torch.where(contact, torch.zeros_like(self._air_steps), self._air_steps + 1)
+        return landed.float()
 
     def _evaluate(self, ctx: "_Context", n: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         terms: dict[str, torch.Tensor] = {}
@@ -243,7 +276,7 @@ class MultiplicativeReward(Transform):
         action = tensordict.get("action").detach().float()
         if self._previous_action is None or self._previous_action.shape[0] != n:
             self._previous_action = torch.zeros_like(action)
-        reward, terms = self._evaluate(self.context(next_tensordict, action), n)
+        reward, terms = self._evaluate(self.context(next_tensordict, action, self._touchdown(next_tensordict)), n)
         self._previous_action = action.clone()
         next_tensordict.set("reward", reward[:, None])
         for name, v in terms.items():
@@ -254,7 +287,10 @@ class MultiplicativeReward(Transform):
         n = tensordict_reset.batch_size[0]
         if self._previous_action is None or self._previous_action.shape[0] != n:
             self._previous_action = torch.zeros(n, robot.NUM_JOINTS)
-        self._previous_action[_reset_mask(tensordict, n)] = 0.0
+        mask = _reset_mask(tensordict, n)
+        self._previous_action[mask] = 0.0
+        if self._air_steps is not None and self._air_steps.shape[0] == n:
+            self._air_steps[mask] = 0                 # a reset robot stands: its first contact is no footstep
         for name in self.term_names:
             tensordict_reset.set((REWARD_TERMS, name), torch.zeros(n, 1))
         return tensordict_reset
@@ -274,10 +310,15 @@ class MultiplicativeReward(Transform):
 class _Context:
     """Lazily computed named tensors for the reward terms (each computed at most once)."""
 
-    def __init__(self, td, action, previous_action, lower, upper, clearance_margin):
+    def __init__(self, td, action, previous_action, lower, upper, clearance_margin, touchdown=None):
         self.td, self.action, self.previous_action = td, action, previous_action
         self.lower, self.upper, self.margin = lower, upper, clearance_margin
         self._cache: dict[str, torch.Tensor] = {}
+        if touchdown is not None:
+            self._cache["touchdown"] = touchdown
+
+    def _touchdown(self):
+        raise KeyError("touchdown: the reward transform computes it while stepping (no step yet)")
 
     def __getitem__(self, name: str) -> torch.Tensor:
         if name not in self._cache:
@@ -296,6 +337,7 @@ class _Context:
     def _foot_xy(self): return self.td.get(keys.FOOT_POS)[..., :2]
     def _target_xy(self): return self.td.get(keys.FOOT_TARGET_WORLD)
     def _swing(self): return self.td.get(keys.FOOT_SWING).float()
+    def _swing_progress(self): return self.td.get(keys.SWING_PROGRESS)
     def _foot_height(self): return self.td.get(keys.FOOT_POS)[..., 2] - robot.FOOT_RADIUS
     def _swing_height(self): return split_behaviour(self.td.get(keys.BEHAVIOUR)).swing_height[:, None]
     def _clearance_reference(self):
