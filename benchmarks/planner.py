@@ -1,7 +1,7 @@
 """Foothold planner speed: ms per ``search_footholds`` call, culled vs the dense reference.
 
-For N = 4096, 256 and 1 envs × 4 legs, an M = 9 grid and K = 64 obstacle boxes per env drawn
-from the catalogue's sizes around each robot (about 16 obstacles per m², the densities of the
+For N = 4096, 256 and 1 envs × 4 legs, the planner's M × M grid (``--grid-size``, default 13)
+and K = 64 obstacle boxes per env drawn from the catalogue's sizes around each robot (about 16 obstacles per m², the densities of the
 paper's track), it times the planner's default (culled) collision test and the dense broadcast
 (every candidate × every box) on the same inputs in the same process, checks that they give the
 same answer and prints the ratio. "default" is ``method="auto"``: dense for a handful of envs,
@@ -41,9 +41,8 @@ from semloco.planning import (
     swing_progress,
     time_to_touchdown,
 )
-from semloco.planning.transforms import FootholdPlanner
+from semloco.planning.transforms import FootholdPlanner, FootholdPlannerConfig
 
-GRID_SIZE = 9
 NUM_BOXES = 64
 SCENE_HALF_WIDTH = 1.0  # boxes fall in a 2 m × 2 m square around each base
 
@@ -90,7 +89,7 @@ def time_ms(fn, repeats: int) -> float:
     return 1e3 * times[len(times) // 2]
 
 
-def reach_table() -> None:
+def reach_table(grid_size: int) -> None:
     """Share of reachable candidates per leg for a few resolutions, speeds and base heights."""
     from semloco.kinematics import Go2Kinematics
 
@@ -99,9 +98,9 @@ def reach_table() -> None:
     f64 = dict(dtype=torch.float64)
     nominal = nominal_footholds(torch.tensor(params.stance_width, **f64),
                                 torch.tensor(params.stance_length, **f64))
-    half = (GRID_SIZE - 1) // 2
+    half = (grid_size - 1) // 2
     steps = torch.arange(-half, half + 1, **f64)
-    print(f"M = {GRID_SIZE}; share of candidates reachable per leg (FL, FR, RL, RR)")
+    print(f"M = {grid_size}; share of candidates reachable per leg (FL, FR, RL, RR)")
     print(f"{'res (m)':>8} {'v_x (m/s)':>10} {'height (m)':>11}   reachable")
     for resolution in (0.02, 0.025, 0.03):
         offsets = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), -1).view(-1, 2) * resolution
@@ -122,15 +121,17 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reach", action="store_true", help="print the workspace table instead")
+    parser.add_argument("--grid-size", type=int, default=FootholdPlannerConfig().grid_size,
+                        help="M of the M x M candidate grid (default: the planner's)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.reach:
-        reach_table()
+        reach_table(args.grid_size)
         return
     generator = torch.Generator().manual_seed(0)
     params = BehaviourParams()
     print(machine())
-    print(f"M = {GRID_SIZE}, K = {NUM_BOXES}, resolution 0.02 m; times are medians (ms per call)")
+    print(f"M = {args.grid_size}, K = {NUM_BOXES}, resolution 0.02 m; times are medians (ms per call)")
     print(f"{'N':>6} {'gait+raibert':>13} {'default':>9} {'culled':>9} {'dense':>9} "
           f"{'dense/default':>14} {'map':>9} {'plan()':>9}")
     for num_envs in (4096, 256, 1):
@@ -151,7 +152,7 @@ def main() -> None:
         raibert, touchdown = plan_inputs()
 
         def search(method):
-            return search_footholds(raibert, touchdown, boxes, valid, grid_size=GRID_SIZE,
+            return search_footholds(raibert, touchdown, boxes, valid, grid_size=args.grid_size,
                                     method=method)
 
         results = {method: search(method) for method in ("auto", "culled", "dense")}
@@ -170,7 +171,7 @@ def main() -> None:
                                          rounds=3 if big else 5, steps=3 if big else max(3, repeats // 3))
         t_default, t_dense = 1e3 * t_default, 1e3 * t_dense
         t_map = time_ms(lambda: search_footholds_on_map(raibert, semantic, threshold=0.9,
-                                                        grid_size=GRID_SIZE), repeats)
+                                                        grid_size=args.grid_size), repeats)
         phases = foot_phases(gait_phase, offsets)
         step_td = TensorDict({
             keys.COMMAND: command, keys.BASE_POSE: base_pose,
@@ -178,7 +179,7 @@ def main() -> None:
             keys.FOOT_PHASE: phases, keys.FOOT_SWING: swing_mask(phases, params.duty),
             keys.SWING_PROGRESS: swing_progress(phases, params.duty),
             keys.OBSTACLE_AABB: boxes, keys.OBSTACLE_VALID: valid}, batch_size=[num_envs])
-        planner = FootholdPlanner()
+        planner = FootholdPlanner(FootholdPlannerConfig(grid_size=args.grid_size))
         t_plan = time_ms(lambda: planner.plan(step_td), repeats)
         print(f"{num_envs:>6} {t_inputs:>13.3f} {t_default:>9.3f} {t_culled:>9.3f} {t_dense:>9.3f} "
               f"{t_dense / t_default:>13.1f}x {t_map:>9.3f} {t_plan:>9.3f}")
