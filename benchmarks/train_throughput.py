@@ -72,6 +72,7 @@ class _LegacyActor(nn.Module):
     def __init__(self, actor: Actor):
         super().__init__()
         self.actor = actor
+        self.in_keys = list(ACTOR_IN_KEYS)  # the paper's inputs (the profile runs without footholds)
 
     def forward(self, command, behaviour, proprio, maps):
         a = self.actor

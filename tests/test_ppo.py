@@ -115,14 +115,33 @@ def test_loss_sees_the_normalizer_the_policy_uses():
     assert float(out["clip_fraction"]) == 0.0
 
 
-def _tiny_trainer(critic_maps: str = "own", **kw):
+def _tiny_trainer(critic_maps: str = "own", extra: tuple[str, ...] = (), **kw):
     from semloco.rl.ppo import PPOTrainer
     from semloco.rl.train import build_config
 
     over = ["num_envs=6", "ppo.steps_per_env=8", "ppo.epochs=2", "ppo.minibatches=3", "task.env.episode_length_s=0.1",
-            f"networks.critic_map_features={critic_maps}"]
+            f"networks.critic_map_features={critic_maps}", *extra]
     cfg = build_config("smoke", over, None, 0)
     return PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, **kw), cfg
+
+
+@pytest.mark.parametrize("critic_maps", ["own", "actor"])
+def test_an_iteration_with_the_foothold_observation_trains_the_weights_that_read_it(critic_maps):
+    """``foothold_inputs``: collection, GAE, minibatches and the loss carry ``obs_footholds``; the
+    normaliser learns its statistics and the first layer's foothold columns get a gradient step."""
+    trainer, _ = _tiny_trainer(critic_maps, ("task.observation.footholds=true", "networks.foothold_inputs=true"))
+    try:
+        actor = trainer.actor_net
+        first = actor.mlp[0].weight
+        columns = slice(ob.VECTOR_DIM, actor.vector_dim)  # after O_t's 73 vector entries
+        before = first[:, columns].detach().clone()
+        m = trainer.iteration()
+        assert math.isfinite(m["loss_objective"]) and math.isfinite(m["approx_kl"])
+        assert actor.normalizer.count > 0
+        assert not torch.allclose(actor.normalizer.mean[columns], torch.zeros(actor.vector_dim - ob.VECTOR_DIM))
+        assert not torch.equal(first[:, columns], before)
+    finally:
+        trainer.close()
 
 
 @pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])

@@ -424,8 +424,8 @@ def config_diff(a, b, prefix: str = "") -> list[str]:
 RESUMABLE_FIELDS = ("checkpoint_every", "checkpoint_minutes", "probe_seconds", "torch_threads", "nthread", "hours",
                     "snapshot_every_steps")
 """Fields a ``--resume`` may change: budgets, bookkeeping and threads, nothing the saved state depends on."""
-RESUMABLE_STAGE_FIELDS = ("max_env_steps", "max_minutes", "stop_when_converged", "converged_velocity_ratio",
-                          "converged_fall_rate")
+RESUMABLE_STAGE_FIELDS = ("max_env_steps", "max_minutes", "time_fraction", "stop_when_converged",
+                          "converged_velocity_ratio", "converged_fall_rate")
 """Fields of any stage a ``--resume`` may change (budgets and the stopping rule); every field of a
 stage that has not started yet may change too."""
 

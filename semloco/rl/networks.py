@@ -2,8 +2,9 @@
 
 Actor (the paper's architecture): a velocity estimator MLP [256, 128] (ELU) turns
 proprioception into v̂; O_t is assembled (:mod:`semloco.rl.observation`); a strided CNN encodes the
-two maps; its features and the normalised 73 vector entries of O_t feed an MLP [512, 256, 128]
-(ELU) that outputs the mean action. The policy is Gaussian with a learned, state-independent
+two maps; its features and the normalised 73 vector entries of O_t (and, with
+``NetworkConfig.foothold_inputs``, the 12 of ``obs_footholds`` after them) feed an MLP
+[512, 256, 128] (ELU) that outputs the mean action. The policy is Gaussian with a learned, state-independent
 std (:func:`make_actor`). The critic sees the same parts plus the privileged state and the
 noiseless maps through a CNN of its own, or, optionally, the actor's map features (one CNN, as in
 the paper's network).
@@ -177,7 +178,8 @@ _PROPRIO_IN_VECTOR = slice(ob.PROPRIO_SLICES["ang_vel"].start, ob.VECTOR_DIM)  #
 class Actor(nn.Module):
     """Mean action from the observation parts; see the module docstring.
 
-    ``forward(command [N,3], behaviour [N,13], proprio [N,54], maps [N,2,30,24]) -> (loc [N,12], v̂ [N,3])``.
+    ``forward(command [N,3], behaviour [N,13], proprio [N,54], maps [N,2,30,24][, footholds [N,12]])
+    -> (loc [N,12], v̂ [N,3])``; ``footholds`` exactly when ``config.foothold_inputs``.
     """
 
     def __init__(self, config: NetworkConfig = NetworkConfig(), num_actions: int = 12):
@@ -277,7 +279,7 @@ MAP_FEATURES = "map_features"
 def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -> ProbabilisticActor:
     """The TorchRL policy: Gaussian over actions with a learned state-independent std.
 
-    Reads :data:`ACTOR_IN_KEYS`; writes ``loc``, ``scale``, ``action``, the log-probability,
+    Reads ``actor.in_keys`` (:func:`actor_in_keys`); writes ``loc``, ``scale``, ``action``, the log-probability,
     ``lin_vel_estimate`` and :data:`MAP_FEATURES`.
     """
     core = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw", LIN_VEL_ESTIMATE, MAP_FEATURES],

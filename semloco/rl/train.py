@@ -280,7 +280,8 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
             nonlocal last_save
             _checkpoint(path, cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before,
                         elapsed_before, log)
-            last_save = time.monotonic()
+            if path.name == "latest.pt":  # a snapshot is no checkpoint to resume from: it keeps the clock
+                last_save = time.monotonic()
 
         bar = tqdm(total=st.max_env_steps, initial=trainer.env_steps, unit="step", unit_scale=True,
                    desc=f"stage {pos + 1}/{len(stages)} {st.name}", disable=not progress, dynamic_ncols=True)
