@@ -185,8 +185,15 @@ def format_table(rows: dict[str, dict[str, dict]]) -> str:
 def plot(rows: dict[str, dict[str, dict]], samples: dict[tuple[str, str], Footsteps], path: Path) -> None:
     densities = sorted({rho for per in rows.values() for rho in per}, key=float)
     policies = list(rows)
-    fig, axes = plt.subplots(len(densities), 3, figsize=(14, 3.3 * len(densities)), squeeze=False,
+    fig, axes = plt.subplots(len(densities), 3, figsize=(16, 3.6 * len(densities)), squeeze=False,
                              constrained_layout=True)
+    from matplotlib.lines import Line2D
+
+    def legend(ax, solid: str, dotted: str) -> None:
+        handles = [Line2D([], [], color=colours[p], label=p) for p in policies]
+        handles += [Line2D([], [], color="k", ls="-", label=solid), Line2D([], [], color="k", ls=":", label=dotted)]
+        ax.legend(handles=handles, fontsize=6, loc="lower right")
+
     colours = {p: plt.cm.tab10(i % 10) for i, p in enumerate(policies)}
     for r, rho in enumerate(densities):
         ax = axes[r, 0]
@@ -198,7 +205,7 @@ def plot(rows: dict[str, dict[str, dict]], samples: dict[tuple[str, str], Footst
         ax.bar(x, td, color="tab:red", label="touchdown on an obstacle")
         ax.bar(x, sw, bottom=td, color="tab:orange", label="touched during the swing")
         ax.bar([i + 0.3 for i in x], st, width=0.25, color="tab:gray", label="stance contacts (not in C)")
-        ax.set_xticks(list(x), names, rotation=15, fontsize=8)
+        ax.set_xticks(list(x), names, rotation=25, ha="right", fontsize=7)
         ax.set_ylabel(f"ρ = {rho}: % of footsteps")
         ax.grid(axis="y", alpha=0.3)
         if r == 0:
@@ -207,32 +214,31 @@ def plot(rows: dict[str, dict[str, dict]], samples: dict[tuple[str, str], Footst
         ax = axes[r, 1]
         for p in names:
             s = samples[(p, rho)]
-            for mask, style, what in ((s.avoidance, "-", "avoidance"), (~s.avoidance, ":", "rest")):
+            for mask, style in ((s.avoidance, "-"), (~s.avoidance, ":")):
                 e = torch.sort(s.error[mask]).values
                 if e.numel():
-                    ax.plot(100 * e, torch.linspace(0, 100, e.numel()), style, color=colours[p],
-                            label=f"{p}, {what}")
+                    ax.plot(100 * e, torch.linspace(0, 100, e.numel()), style, color=colours[p])
         ax.set_xlim(0, 15)
         ax.set_xlabel("touchdown error |foot − target| (cm)")
         ax.set_ylabel("cumulative %")
         ax.grid(alpha=0.3)
         if r == 0:
-            ax.set_title("touchdown error (solid: avoidance footsteps)")
-            ax.legend(fontsize=6)
+            ax.set_title("touchdown error")
+            legend(ax, "avoidance footsteps", "the rest")
         ax = axes[r, 2]
         for p in names:
             s = samples[(p, rho)]
-            for values, style, what in ((s.target_clearance, "-", "target"), (s.foot_clearance, ":", "foot")):
+            for values, style in ((s.target_clearance, "-"), (s.foot_clearance, ":")):
                 v = torch.sort(values.clamp_max(0.5)).values
                 if v.numel():
-                    ax.plot(100 * v, torch.linspace(0, 100, v.numel()), style, color=colours[p], label=f"{p}, {what}")
+                    ax.plot(100 * v, torch.linspace(0, 100, v.numel()), style, color=colours[p])
         ax.axvline(100 * TOUCH_DISTANCE, color="r", lw=0.8)
         ax.set_xlim(0, 20)
         ax.set_xlabel("clearance from the nearest box at touchdown (cm)")
         ax.grid(alpha=0.3)
         if r == 0:
-            ax.set_title("clearance (solid: planned target, dotted: where the foot landed)")
-            ax.legend(fontsize=6)
+            ax.set_title("clearance at touchdown (red: touching distance)")
+            legend(ax, "planned target", "where the foot landed")
     fig.suptitle("Anatomy of step collisions")
     fig.savefig(path, dpi=110)
     plt.close(fig)
