@@ -51,7 +51,7 @@ def parse_run(spec: str) -> tuple[str, Path]:
 
 def main(argv=None) -> dict:
     p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", metavar="[NAME=]RUN_DIR", help="training run folders with snapshots/")
+    p.add_argument("runs", nargs="*", metavar="[NAME=]RUN_DIR", help="training run folders with snapshots/")
     p.add_argument("--stage", default="virtual", help="stage whose snapshots to evaluate (default virtual)")
     p.add_argument("--densities", type=float, nargs="+", default=[10.0, 25.0])
     p.add_argument("--trials", type=int, default=20)
@@ -60,7 +60,19 @@ def main(argv=None) -> dict:
     p.add_argument("--nthread", type=int, default=None)
     p.add_argument("--out", type=Path, default=Path("runs/avoidance_curve"))
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--replot", action="store_true", help="redraw --out's avoidance_curve.png from its JSON and exit")
     a = p.parse_args(argv)
+    if a.replot:
+        saved = a.out / "avoidance_curve.json"
+        if not saved.is_file():
+            p.error(f"--replot: {saved} does not exist")
+        report = json.loads(saved.read_text())
+        plot(report["rows"], report["protocol"]["densities"], a.out / "avoidance_curve.png",
+             report["protocol"].get("track_length", 10.0))
+        print(f"redrew {a.out}/avoidance_curve.png")
+        return report
+    if not a.runs:
+        p.error("give at least one [NAME=]RUN_DIR (or --replot)")
     if a.trials < 1 or a.every < 1 or a.num_envs < 1:
         p.error("--trials, --every and --num-envs must be >= 1")
     runs = [parse_run(spec) for spec in a.runs]
@@ -95,14 +107,15 @@ def main(argv=None) -> dict:
             s = per[density_key(d)]
             rows.append({"run": name, "env_steps": steps, "density": d, "C": s["C"], "C_low": s["C_ci"][0],
                          "C_high": s["C_ci"][1], "S": s["S"], "D": s["D"], "footsteps": s["footsteps"]})
-    report = {"protocol": {"densities": list(protocol.densities), "trials": a.trials, "obstacle_mode": "virtual"},
+    report = {"protocol": {"densities": list(protocol.densities), "trials": a.trials, "obstacle_mode": "virtual",
+                           "track_length": protocol.track_length},
               "rows": rows}
     (a.out / "avoidance_curve.json").write_text(json.dumps(report, indent=1))
     with open(a.out / "avoidance_curve.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    plot(rows, protocol.densities, a.out / "avoidance_curve.png")
+    plot(rows, protocol.densities, a.out / "avoidance_curve.png", protocol.track_length)
     print(f"{'run':<20} {'env steps':>10} " + " ".join(f"{'C @' + density_key(d):>9}" for d in protocol.densities))
     for key in dict.fromkeys((r["run"], r["env_steps"]) for r in rows):
         cells = [r for r in rows if (r["run"], r["env_steps"]) == key]
@@ -116,8 +129,11 @@ def _pct(v) -> str:
     return "—" if v is None or not math.isfinite(v) else f"{v:.1f} %"
 
 
-def plot(rows: list[dict], densities, path: Path) -> None:
-    fig, axes = plt.subplots(1, len(densities), figsize=(5 * len(densities), 3.6), squeeze=False,
+def plot(rows: list[dict], densities, path: Path, track_length: float = 10.0) -> None:
+    """C against env steps per run and density; a hollow marker where the policy did not walk half
+    the track on average (D < ``track_length`` / 2: stepping in place keeps C low without avoiding),
+    each point labelled with its D (m)."""
+    fig, axes = plt.subplots(1, len(densities), figsize=(5.5 * len(densities), 3.8), squeeze=False,
                              constrained_layout=True)
     for ax, d in zip(axes[0], densities):
         ref = [r for r in rows if r["env_steps"] is None and r["density"] == d]
@@ -127,9 +143,16 @@ def plot(rows: list[dict], densities, path: Path) -> None:
         for name in dict.fromkeys(r["run"] for r in rows if r["env_steps"] is not None):
             sel = sorted((r for r in rows if r["run"] == name and r["density"] == d), key=lambda r: r["env_steps"])
             x = [r["env_steps"] / 1e6 for r in sel]
-            ax.plot(x, [r["C"] for r in sel], "-o", ms=3, label=name)
-            ax.fill_between(x, [r["C_low"] for r in sel], [r["C_high"] for r in sel], alpha=0.2)
-        ax.set_title(f"virtual obstacles, ρ = {density_key(d)} /m²")
+            (line,) = ax.plot(x, [r["C"] for r in sel], "-", label=name)
+            ax.fill_between(x, [r["C_low"] for r in sel], [r["C_high"] for r in sel], alpha=0.2, color=line.get_color())
+            for xi, r in zip(x, sel):
+                walked = r["D"] >= 0.5 * track_length
+                ax.plot([xi], [r["C"]], "o", ms=5, color=line.get_color(),
+                        markerfacecolor=line.get_color() if walked else "white")
+                ax.annotate(f"{r['D']:.1f} m", (xi, r["C"]), textcoords="offset points", xytext=(3, 4), fontsize=6,
+                            color=line.get_color())
+        ax.set_title(f"virtual obstacles, ρ = {density_key(d)} /m² (labels: D; hollow: D < {0.5 * track_length:g} m)",
+                     fontsize=9)
         ax.set_xlabel("env steps (M)")
         ax.set_ylabel("step collision rate C (%)")
         ax.set_ylim(0, None)
