@@ -2,32 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
+from _analysis import load_script
 from semloco import keys, robot
 from semloco.geometry import yaw_to_quat
 from semloco.planning import BehaviourParams, nominal_footholds, raibert_footholds
 from semloco.trajlog import (REQUIRED_KEYS, TrajectoryRecorder, load_trajectory, save_trajectory)
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_script(name: str):
-    """Import ``analysis/<name>.py`` as a module (the scripts are not a package)."""
-    spec = importlib.util.spec_from_file_location(f"analysis_{name}", ROOT / "analysis" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 yaw_drift = load_script("yaw_drift")

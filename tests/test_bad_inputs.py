@@ -15,12 +15,12 @@ import math
 import os
 import shutil
 import signal
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from _analysis import load_script
 from semloco.benchmark import cli as bench_cli
 from semloco.benchmark import runner
 from semloco.benchmark.protocol import HeadingHold, Protocol
@@ -38,14 +38,6 @@ TINY = ["num_envs=8", "nthread=1", "ppo.steps_per_env=4", "ppo.epochs=1", "ppo.m
         "stages.0.max_env_steps=128", "stages.1.max_env_steps=64", "probe_seconds=0"]
 """Stage 0: 4 iterations of 32 steps, stage 1: 2; no end-of-stage probe."""
 EVAL = ["--trials", "2", "--time-limit", "0.3", "--num-envs", "2", "--nthread", "1", "--no-progress"]
-
-
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(f"bad_inputs_{name}", ROOT / "analysis" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _fails(main, argv, capsys, *needles) -> str:
@@ -107,7 +99,7 @@ def test_1_evaluation_with_an_unwritable_out_stops_before_the_first_trial(tmp_pa
 
 
 def test_1_reachability_with_an_unwritable_out_stops_before_the_work(tmp_path, monkeypatch, capsys):
-    reachability = _script("reachability")
+    reachability = load_script("reachability")
     (tmp_path / "taken").write_text("x")
     _forbid(monkeypatch, reachability, "sample_states")
     _fails(reachability.main, ["--out", str(tmp_path / "taken"), "--states", "4"], capsys, "--out")
@@ -132,11 +124,11 @@ def test_1_curves_and_analysis_scripts_check_their_paths(tmp_path, capsys):
     old = ROOT / "docs" / "figures" / "cpu_metrics.csv"
     _fails(curves.main, [str(old), "--out", str(tmp_path / "curves.txt")], capsys, "--out", ".png")
     assert curves.read_metrics(old)["stage"][0] == "virtual"  # files of earlier runs stay readable
-    yaw_drift, swing = _script("yaw_drift"), _script("swing_tracking")
+    yaw_drift, swing = load_script("yaw_drift"), load_script("swing_tracking")
     _fails(yaw_drift.main, ["--log", str(tmp_path / "notes.txt"), "--out", str(tmp_path)], capsys, "--log")
     _fails(swing.main, ["--log", str(tmp_path / "missing.npz"), "--out", str(tmp_path)], capsys, "--log")
     _fails(swing.main, ["--cycles", "0", "--out", str(tmp_path)], capsys, "--cycles")
-    _fails(_script("maps").main, ["--scenes", "0", "--out", str(tmp_path)], capsys, "--scenes")
+    _fails(load_script("maps").main, ["--scenes", "0", "--out", str(tmp_path)], capsys, "--scenes")
 
 
 # ------------------------------------------------------------------------------ 2. strict overrides

@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 from tensordict import TensorDict
 
+from _analysis import load_script
 from semloco import keys
 from semloco.trajlog import NEAR_AABB, NEAR_COST, NEAR_VALID, TrajectoryRecorder, load_trajectory, save_trajectory
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"analysis_{name}", ROOT / "analysis" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-collisions = _load("collisions")
+collisions = load_script("collisions")
 
 # Foot 0's story, one env, one row per policy step: (on the floor, touching an obstacle).
 # The other feet stand still on the floor all along.

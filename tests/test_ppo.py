@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 
 from semloco.rl import observation as ob
 from semloco.rl.networks import EmpiricalNormalizer
-from semloco.rl.ppo import PPOConfig, explained_variance, make_advantage
+from semloco.rl.ppo import PPOConfig, _unique, explained_variance, make_advantage
 
 GAMMA, LMBDA = 0.9, 0.8
 
@@ -187,7 +187,7 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         generator.set_state(trainer.generator.get_state())
     finally:
         trainer.close()
-    params = _unique_params(list(policy.parameters()) + list(value.parameters()))
+    params = _unique(list(policy.parameters()) + list(value.parameters()))
     opt = torch.optim.Adam(params, lr=ppo.learning_rate)
     loss = ClipPPOLoss(policy, value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
                        critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
@@ -218,15 +218,6 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
     for key in ("approx_kl", "clip_fraction", "explained_variance", "estimator_mse", "grad_norm", "entropy"):
         assert math.isfinite(metrics[key]), key
-
-
-def _unique_params(params):
-    seen, out = set(), []
-    for p in params:
-        if id(p) not in seen:
-            seen.add(id(p))
-            out.append(p)
-    return out
 
 
 def test_trajectory_episodes_join_batches_by_trajectory_id():
