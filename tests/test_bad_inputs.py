@@ -445,3 +445,11 @@ def test_the_readmes_training_commands_still_parse(tmp_path, monkeypatch):
         train_mod.main(argv)
     assert len(started) == len(commands)
     assert any(cfg.stages[1].command_ranges == ((-0.2, 0.8), (-0.2, 0.2), (-0.5, 0.5)) for cfg in started)
+
+
+def test_a_stage_can_narrow_its_command_ranges_and_initial_box_together():
+    box = "((0.3,0.5),(-0.1,0.1),(-0.3,0.3))"
+    cfg = apply_overrides(preset("cpu"), [f"stages.0.command_ranges={box}", f"stages.0.command_initial={box}"])
+    command = cfg.stage_task(0).command
+    assert command.ranges == command.initial == ((0.3, 0.5), (-0.1, 0.1), (-0.3, 0.3))
+    assert cfg.stage_task(1).command == cfg.task.command

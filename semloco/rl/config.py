@@ -117,11 +117,11 @@ class TrainConfig:
                       obstacle_mode=st.obstacle_mode, obstacle_classes=st.obstacle_classes,
                       density=st.density.start if st.density.enabled else st.density.maximum,
                       max_density=st.density.maximum)
-        command = self.task.command
-        if st.command_ranges is not None:
-            command = replace(command, ranges=tuple(map(tuple, st.command_ranges)))
-        if st.command_initial is not None:
-            command = replace(command, initial=tuple(map(tuple, st.command_initial)))
+        # One replace for both: a stage narrowing the ranges must be able to move the initial box
+        # inside them (two replaces would validate the old box against the new ranges).
+        overrides = {name: tuple(map(tuple, value)) for name, value in
+                     (("ranges", st.command_ranges), ("initial", st.command_initial)) if value is not None}
+        command = replace(self.task.command, **overrides)
         task = replace(self.task, env=env, density=st.density, command=command, seed=self.seed + 7 * index)
         return ablate(task, self.ablation) if self.ablation else task
 
