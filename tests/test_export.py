@@ -136,3 +136,14 @@ def test_an_actor_with_foothold_inputs_exports_with_a_fifth_input():
     assert input_names(actor)[-1] == ob.OBS_FOOTHOLDS and len(inputs) == 5
     model = torch.jit.script(DeployablePolicy(actor))
     torch.testing.assert_close(model(*inputs), actor(*inputs)[0], atol=1e-5, rtol=1e-5)
+
+
+def test_an_actor_with_the_linear_map_encoder_exports_the_same_actions():
+    from semloco.rl.networks import Actor, LinearMapEncoder, NetworkConfig
+
+    actor = Actor(NetworkConfig(actor_hidden=(16,), estimator_hidden=(8,), map_features=4, map_encoder="linear")).eval()
+    assert isinstance(actor.encoder, LinearMapEncoder)
+    actor.normalizer.update(torch.randn(64, ob.VECTOR_DIM) * 3 + 1)
+    inputs = example_inputs(3)
+    model = torch.jit.script(DeployablePolicy(actor))
+    torch.testing.assert_close(model(*inputs), actor(*inputs)[0], atol=1e-5, rtol=1e-5)

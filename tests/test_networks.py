@@ -62,3 +62,22 @@ def test_one_estimator_pass_serves_the_policy_and_the_regression_loss():
     (actor.estimate_velocity(parts[2]) - target).square().sum().backward()
     for g, p in zip(got, actor.estimator.parameters()):
         assert torch.allclose(g, p.grad)
+
+
+def test_the_linear_map_encoder_weighs_every_cell_of_both_maps():
+    from semloco.rl.networks import Critic, LinearMapEncoder, make_map_encoder
+
+    cfg = NetworkConfig(map_features=4, map_encoder="linear")
+    enc = make_map_encoder(cfg)
+    assert isinstance(enc, LinearMapEncoder) and isinstance(make_map_encoder(NET), MapEncoder)
+    maps = torch.zeros(2, 3, 2, 30, 24)  # a batch of [2, 3] envs
+    maps[1, 2, 1, 29, 23] = 1.0           # the last cell of the second map of one env
+    layer = enc.head[0]
+    expected = F.elu(layer.bias + layer.weight[:, -1])
+    out = enc(maps)
+    assert out.shape == (2, 3, 4)
+    torch.testing.assert_close(out[1, 2], expected)
+    torch.testing.assert_close(out[0, 0], F.elu(layer.bias))
+    assert isinstance(Critic(cfg).encoder, LinearMapEncoder)
+    with pytest.raises(ValueError, match="map_encoder"):
+        NetworkConfig(map_encoder="mlp")

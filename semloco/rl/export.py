@@ -89,7 +89,8 @@ class DeployablePolicy(nn.Module):
         self.register_buffer("proprio_denominator", denom[_PROPRIO_IN_VECTOR].clone())
         self.clip = float(norm.clip)
         self.estimator = copy.deepcopy(actor.estimator)
-        self.conv = copy.deepcopy(actor.encoder.conv)
+        # a LinearMapEncoder has no convolutions: its head reads the flattened maps
+        self.conv = copy.deepcopy(actor.encoder.conv) if hasattr(actor.encoder, "conv") else nn.Flatten()
         self.head = copy.deepcopy(actor.encoder.head)
         self.mlp = copy.deepcopy(actor.mlp)
         self.eval()

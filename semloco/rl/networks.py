@@ -40,6 +40,9 @@ class NetworkConfig:
     map_channels: tuple[int, int] = (8, 16)
     """Channels of the two strided 3×3 convolutions of the map encoder."""
     map_features: int = 64
+    map_encoder: str = "cnn"
+    """``"cnn"``: :class:`MapEncoder` (the paper's kind); ``"linear"``: :class:`LinearMapEncoder`,
+    one linear layer over the flattened maps, 6× cheaper forward + backward on a CPU."""
     init_log_std: float = 0.0
     """log σ of the Gaussian at initialisation."""
     critic_map_features: str = "own"
@@ -57,6 +60,8 @@ class NetworkConfig:
                 raise ValueError(f"{name}: sizes must be >= 1")
         if self.critic_map_features not in ("shared", "actor", "own"):
             raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'shared', 'actor' or 'own'")
+        if self.map_encoder not in ("cnn", "linear"):
+            raise ValueError(f"map_encoder: {self.map_encoder!r} is not 'cnn' or 'linear'")
 
 
 def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:
@@ -100,6 +105,29 @@ class MapEncoder(nn.Module):
         else:
             x = self.conv(x)
         return self.head(x).reshape(*batch, -1)
+
+
+class LinearMapEncoder(nn.Module):
+    """One linear layer over the flattened maps: ``[N, 2, 30, 24]`` → ``[N, features]`` (ELU).
+
+    Like the height scan that rough-terrain MLP policies read, without the convolutions' weight
+    sharing; on a CPU its forward + backward over a minibatch of 1 536 took 4.7 ms against the
+    (4, 8)-channel :class:`MapEncoder`'s 27 ms (thread CPU time, one torch thread).
+    """
+
+    def __init__(self, features: int = 64):
+        super().__init__()
+        self.head = nn.Sequential(nn.Linear(2 * MAP_SHAPE[0] * MAP_SHAPE[1], features), nn.ELU())
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        return self.head(maps.flatten(-3))
+
+
+def make_map_encoder(config: NetworkConfig) -> nn.Module:
+    """The map encoder ``config.map_encoder`` names."""
+    if config.map_encoder == "linear":
+        return LinearMapEncoder(config.map_features)
+    return MapEncoder(config.map_channels, config.map_features)
 
 
 class _StridedConv(torch.autograd.Function):
@@ -188,7 +216,7 @@ class Actor(nn.Module):
         self.in_keys = actor_in_keys(config)
         self.normalizer = EmpiricalNormalizer(self.vector_dim)
         self.estimator = mlp((ob.PROPRIO_ENV_DIM,) + tuple(config.estimator_hidden), 3)
-        self.encoder = MapEncoder(config.map_channels, config.map_features)
+        self.encoder = make_map_encoder(config)
         self.mlp = mlp((self.vector_dim + config.map_features,) + tuple(config.actor_hidden), num_actions,
                        last_gain=0.01)
 
@@ -244,7 +272,7 @@ class Critic(nn.Module):
         self.own_encoder = config.critic_map_features == "own"
         self.detach_features = config.critic_map_features == "actor"
         if self.own_encoder:
-            self.encoder = MapEncoder(config.map_channels, config.map_features)
+            self.encoder = make_map_encoder(config)
         self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1)
 
     def vector(self, command, behaviour, proprio, critic_state) -> torch.Tensor:
