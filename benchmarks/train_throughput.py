@@ -61,6 +61,8 @@ def median(xs):
 
 # ---------------------------------------------------------------------- the trainer before issue 13
 def _legacy_encode(encoder, maps):
+    if not hasattr(encoder, "conv"):  # the linear map encoder: no convolutions, nothing older to run
+        return encoder(maps)
     batch = maps.shape[:-3]
     return encoder.head(encoder.conv(maps.reshape(-1, 2, *MAP_SHAPE))).reshape(*batch, -1)
 
@@ -430,7 +432,8 @@ def main():
     n = a.num_envs
     print(f"machine: {machine()}")
     print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {n}, density {task.env.density}, "
-          f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} {cfg.networks.map_channels}, "
+          f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} "
+          f"{cfg.networks.map_channels if cfg.networks.map_encoder == 'cnn' else 'linear map encoder'}, "
           f"load average {_loadavg()}")
 
     bare = Go2Env(task.env)
