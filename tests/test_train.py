@@ -222,3 +222,18 @@ def test_snapshots_are_slim_and_taken_every_so_many_env_steps(tmp_path):
     assert names == ["virtual_000000064.pt", "virtual_000000128.pt"]
     snap = load_checkpoint(tmp_path / "snapshots" / names[-1])
     assert snap["slim"] and snap["trainer"]["env_steps"] == 128 and "optimizer" not in snap["trainer"]
+
+
+def test_the_cpu_avoid_preset_is_the_cpu_preset_with_the_avoidance_signal():
+    from semloco.rl.config import preset, validate
+
+    cpu, avoid = preset("cpu"), preset("cpu-avoid")
+    validate(avoid)
+    assert avoid.preset == "cpu-avoid" and avoid.stages[0].max_env_steps == 4_080_000
+    assert not avoid.stages[0].stop_when_converged and avoid.stages[1] == cpu.stages[1]
+    assert avoid.task.reward.primary[2].weight == 4.0 and cpu.task.reward.primary[2].weight == 0.0
+    assert avoid.task.reward.penalties[12].weight == 0.5
+    assert avoid.task.observation.footholds and avoid.networks.foothold_inputs
+    assert avoid.stage_task(0).command.ranges == ((0.3, 0.5), (-0.1, 0.1), (-0.3, 0.3))
+    assert avoid.stage_task(1).command == cpu.stage_task(1).command
+    assert avoid.ppo == cpu.ppo

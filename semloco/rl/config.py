@@ -156,7 +156,8 @@ def _stages(minutes1: float, minutes2: float, steps1: int, steps2: int, converge
 
 def preset(name: str) -> TrainConfig:
     """``smoke`` (about a minute on 2 cores), ``cpu`` (this kind of machine, about an hour),
-    ``cpu-long`` (the same, 3.5 hours) or ``paper`` (4096 envs as in the paper)."""
+    ``cpu-long`` (the same, 3.5 hours), ``cpu-avoid`` (``cpu`` with the stage-1 signal that learnt
+    avoidance, :data:`CPU_AVOID_OVERRIDES`) or ``paper`` (4096 envs as in the paper)."""
     if name == "smoke":
         return TrainConfig(
             preset="smoke", num_envs=64,
@@ -188,12 +189,29 @@ def preset(name: str) -> TrainConfig:
         cpu = preset("cpu")
         return replace(cpu, preset="cpu-long", hours=3.5, checkpoint_minutes=5.0,
                        stages=tuple(replace(st, max_env_steps=2_000_000_000) for st in cpu.stages))
+    if name == "cpu-avoid":
+        # The cpu preset with the stage-1 signal that learnt avoidance in the fewest steps (README,
+        # "Which learning signal teaches placement", E8): C 0.44 x the blind walk's at rho 10 in
+        # virtual mode after 4.08 M env steps, walking slowly (0.16 m/s under a 0.4 m/s command).
+        cfg = apply_overrides(preset("cpu"), list(CPU_AVOID_OVERRIDES))
+        return replace(cfg, preset="cpu-avoid")
     if name == "paper":
         return TrainConfig(preset="paper", num_envs=4096, stages=_stages(90.0, 210.0, 2_000_000_000, 2_000_000_000, True))
     raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
-PRESETS = ("smoke", "cpu", "cpu-long", "paper")
+PRESETS = ("smoke", "cpu", "cpu-long", "cpu-avoid", "paper")
+
+CPU_AVOID_OVERRIDES = (
+    "stages.0.max_env_steps=4080000", "stages.0.max_minutes=60", "stages.0.stop_when_converged=false",
+    "snapshot_every_steps=340000",
+    "task.reward.primary.2.weight=4.0",          # foothold_touchdown_exp, sigma (2 cm)^2
+    "task.reward.penalties.12.weight=0.5",       # foot_obstacle_count
+    "task.observation.footholds=true", "networks.foothold_inputs=true",
+    "stages.0.command_initial=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
+    "stages.0.command_ranges=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
+)
+"""``cpu-avoid``: the overrides of the ``cpu`` preset that trained E8 (the README's commands)."""
 
 
 def apply_overrides(config, overrides: list[str]):

@@ -424,7 +424,7 @@ def print_summary(summary: dict) -> None:
 
 def main(argv=None):
     p = Parser(prog="python -m semloco.rl.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=PRESETS, default=None, help="smoke (default), cpu or paper")
+    p.add_argument("--preset", choices=PRESETS, default=None, help="smoke (default), cpu, cpu-long, cpu-avoid or paper")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default runs/<preset>; with --resume, the checkpoint's folder)")
     p.add_argument("--ablation", default=None, help="blind, no-virtual-stage, strict-clearance or no-semantic")
