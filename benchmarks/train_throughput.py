@@ -41,7 +41,8 @@ from semloco.envs import Go2Env
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
 from semloco.rl.config import apply_overrides, preset
-from semloco.rl.networks import ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, NetworkConfig, make_actor
+from semloco.rl.networks import (ACTOR_IN_KEYS, CRITIC_IN_KEYS, Actor, Critic, LinearMapEncoder, NetworkConfig,
+                                  make_actor)
 from semloco.rl.ppo import PPOTrainer, Stopwatch, _unique
 from semloco.rl.task import make_env
 
@@ -61,7 +62,7 @@ def median(xs):
 
 # ---------------------------------------------------------------------- the trainer before issue 13
 def _legacy_encode(encoder, maps):
-    if not hasattr(encoder, "conv"):  # the linear map encoder: no convolutions, nothing older to run
+    if isinstance(encoder, LinearMapEncoder):  # no convolutions: nothing older to run
         return encoder(maps)
     batch = maps.shape[:-3]
     return encoder.head(encoder.conv(maps.reshape(-1, 2, *MAP_SHAPE))).reshape(*batch, -1)

@@ -46,7 +46,7 @@ from semloco.cli import Parser, input_errors, writable_dir
 from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 from semloco.planning.gait import BEHAVIOUR_FIELDS
 from semloco.rl import observation as ob
-from semloco.rl.networks import _PROPRIO_IN_VECTOR, Actor
+from semloco.rl.networks import _PROPRIO_IN_VECTOR, Actor, LinearMapEncoder
 
 FORMAT_NAME = "semloco-policy"
 FORMAT_VERSION = 1
@@ -90,7 +90,8 @@ class DeployablePolicy(nn.Module):
         self.clip = float(norm.clip)
         self.estimator = copy.deepcopy(actor.estimator)
         # a LinearMapEncoder has no convolutions: its head reads the flattened maps
-        self.conv = copy.deepcopy(actor.encoder.conv) if hasattr(actor.encoder, "conv") else nn.Flatten()
+        linear = isinstance(actor.encoder, LinearMapEncoder)
+        self.conv = nn.Flatten() if linear else copy.deepcopy(actor.encoder.conv)
         self.head = copy.deepcopy(actor.encoder.head)
         self.mlp = copy.deepcopy(actor.mlp)
         self.eval()

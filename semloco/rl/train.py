@@ -48,7 +48,6 @@ from tqdm import tqdm
 from semloco.cli import Parser, input_errors, one_line, readable_file, writable_dir, writable_file
 from semloco.rl.config import PRESETS, TrainConfig, apply_overrides, preset, resume_conflicts, validate
 from semloco.rl.loggers import CSV_FIRST, DEFAULT_LOGGERS, RunLog, parse_loggers  # noqa: F401 (CSV_FIRST re-exported)
-from semloco.rl.networks import Actor, Critic
 from semloco.rl.ppo import PPOTrainer, velocity_probe
 from semloco.versions import package_versions
 
