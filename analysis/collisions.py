@@ -15,7 +15,11 @@ For every (policy, density) log, the footsteps are those of the benchmark's C
   the nearest box footprint) and whether the planner had moved it ≥ ``--avoid`` (2 cm) from its
   Raibert point (an *avoidance* footstep);
 * **the touchdown error**: horizontal distance between where the foot landed and the target,
-  separately for avoidance footsteps and the rest.
+  separately for avoidance footsteps and the rest;
+* **what a swing collision touched**: the height of the tallest box the foot came within touching
+  distance of during that swing, in bins (:data:`HEIGHT_BINS`): a swing that meets a box taller
+  than the walk's swing apex cannot clear it by placement alone. A swing contact whose box is not
+  among the logged nearest ones counts as *unlocated*.
 
 Needs logs with ``foot_target_world``, ``foot_raibert_world``, ``foot_obstacle_contact`` and the
 obstacles near the robot (``near_obstacle_*``), which ``--log-trajectories`` writes. Writes
@@ -40,8 +44,9 @@ import torch  # noqa: E402
 
 from semloco import keys  # noqa: E402
 from semloco.cli import Parser  # noqa: E402
-from semloco.benchmark.metrics import FOOT_RADIUS, TOUCH_MARGIN, count_footsteps, support_contact  # noqa: E402
-from semloco.trajlog import DONE, NEAR_AABB, NEAR_VALID, Trajectory, load_trajectory  # noqa: E402
+from semloco.benchmark.metrics import (  # noqa: E402
+    FOOT_RADIUS, TOUCH_MARGIN, count_footsteps, support_contact, touched_cost)
+from semloco.trajlog import DONE, NEAR_AABB, NEAR_HEIGHT, NEAR_VALID, Trajectory, load_trajectory  # noqa: E402
 
 TRIAL_KEY = "eval_trial"
 """The benchmark's per-step trial index (-1: the env runs no trial)."""
@@ -50,7 +55,11 @@ AVOID_DISTANCE = 0.02
 TOUCH_DISTANCE = FOOT_RADIUS + TOUCH_MARGIN
 """The benchmark counts a foot this close to a box (m) as touching it."""
 NEEDED = (keys.FOOT_POS, keys.FOOT_CONTACT, keys.FOOT_OBSTACLE_CONTACT, keys.FOOT_TARGET_WORLD,
-          keys.FOOT_RAIBERT_WORLD, NEAR_AABB, NEAR_VALID)
+          keys.FOOT_RAIBERT_WORLD, NEAR_AABB, NEAR_HEIGHT, NEAR_VALID)
+HEIGHT_BINS = (0.02, 0.05, 0.08)
+"""Edges (m) of the box-height bins of swing collisions: below 2 cm (what a noisy elevation map
+loses), 2–5, 5–8 and from 8 cm (above the scripted walks' swing apex of about 8 cm at the sole)."""
+HEIGHT_LABELS = ("below_2cm", "2_5cm", "5_8cm", "8cm_up")
 
 
 @dataclass
@@ -71,6 +80,9 @@ class Footsteps:
     """bool: the target lay ≥ AVOID_DISTANCE from its Raibert point."""
     stance_contacts: int
     """Contacts begun by standing feet over the whole log."""
+    touched_height: torch.Tensor
+    """Height of the tallest box the foot came within touching distance of while it collided on
+    this footstep (m; 0 where it collided with none of the logged boxes or did not collide)."""
 
 
 def box_clearance(points: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -100,11 +112,14 @@ def footsteps(log: Trajectory, avoid: float = AVOID_DISTANCE) -> Footsteps:
         start[1:] |= log[DONE].reshape(t_len, n)[:-1].bool()
     obstacle = log[keys.FOOT_OBSTACLE_CONTACT].bool()
     support = support_contact(log[keys.FOOT_CONTACT], obstacle, rigid_log(log))
-    ev = count_footsteps(support, obstacle, episode_start=start)
+    boxes, valid, box_height = log[NEAR_AABB], log[NEAR_VALID], log[NEAR_HEIGHT]
+    # the footstep counter's "harm" is the largest cost touched on a footstep: with each box's
+    # height as its cost, that is the tallest box touched
+    near_height = touched_cost(log[keys.FOOT_POS], boxes, box_height, box_height, valid)
+    ev = count_footsteps(support, obstacle, cost=near_height, episode_start=start)
     step = ev.touchdown & active[..., None]                                     # [T, N, 4]
     foot_xy = log[keys.FOOT_POS][..., :2]
     target = log[keys.FOOT_TARGET_WORLD]
-    boxes, valid = log[NEAR_AABB], log[NEAR_VALID]
     target_gap = box_clearance(target, boxes, valid)                            # [T, N, 4]
     foot_gap = box_clearance(foot_xy, boxes, valid)
     moved = (target - log[keys.FOOT_RAIBERT_WORLD]).norm(dim=-1)
@@ -113,6 +128,7 @@ def footsteps(log: Trajectory, avoid: float = AVOID_DISTANCE) -> Footsteps:
         target_clearance=target_gap[step], foot_clearance=foot_gap[step],
         error=(foot_xy - target).norm(dim=-1)[step], avoidance=moved[step] >= avoid,
         stance_contacts=int((ev.stance_contact & active[..., None]).sum()),
+        touched_height=ev.harm[step],
     )
 
 
@@ -145,7 +161,19 @@ def summarize(steps: Footsteps) -> dict:
         "error_p90_rest": _quantile(steps.error[rest], 0.9),
         "C_avoidance": _pct((steps.landed_on | steps.swing_only)[avoid]),
         "C_rest": _pct((steps.landed_on | steps.swing_only)[rest]),
+        **swing_by_height(steps),
     }
+
+
+def swing_by_height(steps: Footsteps) -> dict[str, float | None]:
+    """Swing collisions (% of all footsteps) by the height of the tallest box touched
+    (:data:`HEIGHT_BINS`), and those whose box is not in the log (``C_swing_unlocated``)."""
+    h, swing = steps.touched_height, steps.swing_only
+    located = swing & (h > 0)
+    bins = torch.bucketize(h, torch.tensor(HEIGHT_BINS, dtype=h.dtype), right=True)
+    out = {f"C_swing_{label}": _pct(located & (bins == i)) for i, label in enumerate(HEIGHT_LABELS)}
+    out["C_swing_unlocated"] = _pct(swing & ~(h > 0))
+    return out
 
 
 def benchmark_c(log: Trajectory) -> float | None:
@@ -160,7 +188,8 @@ def benchmark_c(log: Trajectory) -> float | None:
 COLUMNS = ("footsteps", "C", "C_touchdown", "C_swing", "stance_contacts_per_100_footsteps",
            "avoidance_footsteps", "target_within_touch", "target_clearance_median", "target_clearance_p10",
            "error_median_avoidance", "error_p90_avoidance", "error_median_rest", "error_p90_rest",
-           "C_avoidance", "C_rest", "C_benchmark")
+           "C_avoidance", "C_rest", *(f"C_swing_{label}" for label in HEIGHT_LABELS), "C_swing_unlocated",
+           "C_benchmark")
 
 
 def _fmt(v, scale=1.0, digits=1) -> str:
@@ -168,14 +197,14 @@ def _fmt(v, scale=1.0, digits=1) -> str:
 
 
 def format_table(rows: dict[str, dict[str, dict]]) -> str:
-    head = (f"{'policy':<22} {'rho':>4} {'steps':>6} {'C %':>6} {'touchdn':>7} {'swing':>6} {'stance':>6} "
+    head = (f"{'policy':<22} {'rho':>4} {'steps':>6} {'C %':>6} {'touchdn':>7} {'swing':>6} {'≥8cm':>5} {'stance':>6} "
             f"{'avoid %':>7} {'tgt<3.2cm':>9} {'err avoid cm (p50/p90)':>22} {'err rest cm':>12}")
     lines = [head, "-" * len(head)]
     for policy, per in rows.items():
         for rho, r in per.items():
             lines.append(
                 f"{policy:<22} {rho:>4} {r['footsteps']:>6} {_fmt(r['C']):>6} {_fmt(r['C_touchdown']):>7} "
-                f"{_fmt(r['C_swing']):>6} {_fmt(r['stance_contacts_per_100_footsteps']):>6} "
+                f"{_fmt(r['C_swing']):>6} {_fmt(r['C_swing_8cm_up']):>5} {_fmt(r['stance_contacts_per_100_footsteps']):>6} "
                 f"{_fmt(r['avoidance_footsteps']):>7} {_fmt(r['target_within_touch']):>9} "
                 f"{_fmt(r['error_median_avoidance'], 100) + ' / ' + _fmt(r['error_p90_avoidance'], 100):>22} "
                 f"{_fmt(r['error_median_rest'], 100) + ' / ' + _fmt(r['error_p90_rest'], 100):>12}")
@@ -203,7 +232,11 @@ def plot(rows: dict[str, dict[str, dict]], samples: dict[tuple[str, str], Footst
         sw = [rows[p][rho]["C_swing"] or 0.0 for p in names]
         st = [rows[p][rho]["stance_contacts_per_100_footsteps"] or 0.0 for p in names]
         ax.bar(x, td, color="tab:red", label="touchdown on an obstacle")
-        ax.bar(x, sw, bottom=td, color="tab:orange", label="touched during the swing")
+        tall = [rows[p][rho]["C_swing_8cm_up"] or 0.0 for p in names]
+        low = [a - b for a, b in zip(sw, tall)]
+        ax.bar(x, low, bottom=td, color="tab:orange", label="touched during the swing, box < 8 cm or unlocated")
+        ax.bar(x, tall, bottom=[a + b for a, b in zip(td, low)], color="tab:brown",
+               label="touched during the swing, box ≥ 8 cm tall")
         ax.bar([i + 0.3 for i in x], st, width=0.25, color="tab:gray", label="stance contacts (not in C)")
         ax.set_xticks(list(x), names, rotation=25, ha="right", fontsize=7)
         ax.set_ylabel(f"ρ = {rho}: % of footsteps")

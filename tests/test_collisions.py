@@ -79,6 +79,23 @@ def test_the_anatomy_splits_a_hand_built_trajectory(tmp_path):
     torch.testing.assert_close(steps.foot_clearance, torch.tensor([0.07, 0.10, 0.07]))
 
 
+@pytest.mark.parametrize("box_height, label", [(0.12, "8cm_up"), (0.03, "2_5cm"), (None, "unlocated")])
+def test_swing_collisions_are_split_by_the_height_of_the_box_touched(tmp_path, box_height, label):
+    log = _log(tmp_path)
+    if box_height is not None:
+        # swing 1 brushes box 0 (x 0.10 to 0.20) with the foot centre 5 cm above the floor: inside a
+        # 12 cm box, 2 cm above a 3 cm one (within touching distance, 2.2 + 1 cm)
+        foot = log[keys.FOOT_POS].clone()
+        foot[3, 0, 0] = torch.tensor([0.15, 0.0, 0.05])
+        log.data.set(keys.FOOT_POS, foot)
+        log.data.set("near_obstacle_height", torch.full_like(log["near_obstacle_height"], box_height))
+    row = collisions.summarize(collisions.footsteps(log))
+    names = [f"C_swing_{x}" for x in (*collisions.HEIGHT_LABELS, "unlocated")]
+    assert {n: row[n] for n in names} == {n: pytest.approx(100 / 3 if n == f"C_swing_{label}" else 0.0)
+                                          for n in names}
+    assert sum(row[n] for n in names) == pytest.approx(row["C_swing"])
+
+
 def test_rigid_obstacles_carry_the_foot_so_landing_on_one_is_a_touchdown(tmp_path):
     log = _log(tmp_path, mode="rigid")
     floor = log[keys.FOOT_CONTACT].clone()
