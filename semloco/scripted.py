@@ -61,6 +61,7 @@ from semloco.planning import (
     nominal_footholds,
     predict_base_pose,
     raibert_footholds,
+    swing_detour,
     swing_height_reference_strict,
     swing_mask,
     swing_progress,
@@ -380,6 +381,15 @@ class ScriptedWalk(TensorDictModuleBase):
         tensordict.set("action", action.to(torch.float32))
         return tensordict
 
+    def options(self) -> dict:
+        """The constructor's keyword options besides the gait and the kinematics."""
+        return {"follow_planner": self.follow_planner}
+
+    def signature(self) -> str:
+        """What the walk does, as text: its class, gait and options (two walks with the same
+        signature act alike; the benchmark's cells of a built-in policy are keyed on it)."""
+        return f"{type(self).__name__}({self.config!r}, {self.options()!r})"
+
     def with_config(self, **changes) -> "ScriptedWalk":
         """A copy with some gait fields changed (the kinematics are shared)."""
         return ScriptedWalk(replace(self.config, **changes), follow_planner=self.follow_planner,
@@ -409,6 +419,15 @@ class PlannedWalk(ScriptedWalk):
     land), not the nominal one: with the planner's displaced footholds the nominal sway let 25 %
     of the track trials at ρ = 10 fall.
 
+    **Detours.** A swing whose straight way crosses a box at least ``detour_height`` tall (the walk's
+    sole clears about 8 cm at mid-swing) bends sideways around it: ``swing_detour`` gives the
+    smaller of the left and right offsets that pass every such box with ``detour_clearance`` to
+    spare beyond the foot radius, at most ``max_detour``, applied with a ``√sin`` profile over the
+    horizontal progress (full at mid-swing, zero at both ends, so lift-off and landing points do not
+    move). Measured on the virtual track (ρ = 10, 40 trials, ``analysis/collisions.py``): C 11.1 →
+    7.4 % (swing collisions with boxes ≥ 8 cm tall 4.8 → 2.0 %), successes 95 → 82 %. Off with
+    ``detour_height=None``.
+
     ``step_over=True`` raises each swing's apex over the tallest box on its straight way
     (:func:`semloco.planning.corridor_height`, + ``step_over_clearance``, at most ``max_apex``):
     measured on the track (virtual, ρ = 10, 20 trials) it lowered C from 11.7 to 10.1 % at the
@@ -430,10 +449,16 @@ class PlannedWalk(ScriptedWalk):
 
     def __init__(self, config: ScriptedWalkConfig = PLANNED_WALK_CONFIG, *,
                  kinematics: Go2Kinematics | None = None, swing_feedback: float = 0.7,
-                 step_over: bool = False, step_over_clearance: float = 0.03, max_apex: float = 0.16):
+                 step_over: bool = False, step_over_clearance: float = 0.03, max_apex: float = 0.16,
+                 detour_height: float | None = 0.06, detour_clearance: float = 0.02, max_detour: float = 0.12):
         super().__init__(config, kinematics=kinematics)
         if not swing_feedback >= 0:
             raise ValueError(f"swing_feedback must be >= 0, got {swing_feedback}")
+        if not ((detour_height is None or detour_height >= 0) and detour_clearance >= 0 and max_detour >= 0):
+            raise ValueError(f"detour_height (or None), detour_clearance and max_detour must be >= 0, got "
+                             f"{detour_height}, {detour_clearance} and {max_detour}")
+        self.detour_height = None if detour_height is None else float(detour_height)
+        self.detour_clearance, self.max_detour = float(detour_clearance), float(max_detour)
         if not (step_over_clearance >= 0 and max_apex > 0):
             raise ValueError(f"step_over_clearance must be >= 0 and max_apex > 0, got "
                              f"{step_over_clearance} and {max_apex}")
@@ -447,10 +472,15 @@ class PlannedWalk(ScriptedWalk):
         self._stand: torch.Tensor | None = None        # [N, 4, 2] planned offset of each stance
         self._walk_swing: torch.Tensor | None = None   # [N, 4] the walk's swing flags last step
 
+    def options(self) -> dict:
+        """The constructor's keyword options besides the gait and the kinematics."""
+        return {"swing_feedback": self.swing_feedback, "step_over": self.step_over,
+                "step_over_clearance": self.step_over_clearance, "max_apex": self.max_apex,
+                "detour_height": self.detour_height, "detour_clearance": self.detour_clearance,
+                "max_detour": self.max_detour}
+
     def with_config(self, **changes) -> "PlannedWalk":
-        return PlannedWalk(replace(self.config, **changes), kinematics=self.kin, swing_feedback=self.swing_feedback,
-                           step_over=self.step_over, step_over_clearance=self.step_over_clearance,
-                           max_apex=self.max_apex)
+        return PlannedWalk(replace(self.config, **changes), kinematics=self.kin, **self.options())
 
     def _phases(self, gait_phase: torch.Tensor) -> torch.Tensor:
         """The walk's own foot phases ``[N, 4]`` at ``gait_phase [N]`` (with the lead)."""
@@ -516,6 +546,11 @@ class PlannedWalk(ScriptedWalk):
                                       tensordict.get(keys.OBSTACLE_VALID))
             apex = torch.maximum(apex, tallest + self.step_over_clearance)
             apex = apex.clamp_max(self.max_apex)
+        detour = torch.zeros_like(end_w)
+        if self.detour_height is not None and keys.OBSTACLE_AABB in tensordict.keys():
+            detour = swing_detour(self._liftoff, end_w, f64(keys.OBSTACLE_AABB), f64(keys.OBSTACLE_HEIGHT),
+                                  tensordict.get(keys.OBSTACLE_VALID), self.detour_height,
+                                  robot.FOOT_RADIUS + self.detour_clearance, self.max_detour)   # [N, 4, 2]
         # the base's measured velocity (the sway included) moves it at the feed-forward's phases
         v_world = quat_rotate(quat, f64(keys.BASE_LIN_VEL))                      # [N, 3]
         phi = self._phases(phase)                                                # [N, 4], with the lead
@@ -525,7 +560,7 @@ class PlannedWalk(ScriptedWalk):
         def swing_points(shift):
             progress = ((phi + shift - c.duty) / (1.0 - c.duty)).clamp(0.0, 1.0)
             s_ = (0.5 - 0.5 * torch.cos(torch.pi * progress))[..., None]
-            xy = self._liftoff + (end_w - self._liftoff) * s_
+            xy = self._liftoff + (end_w - self._liftoff) * s_ + detour * torch.sin(torch.pi * s_).clamp_min(0.0).sqrt()
             # ends as deep below the floor as the stance line starts: the foot lands on time
             z = (robot.FOOT_RADIUS - c.stance_depth * s_[..., 0]
                  + apex * torch.sqrt(swing_height_reference_strict(progress, 1.0)))

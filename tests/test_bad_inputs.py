@@ -379,6 +379,24 @@ def test_an_evaluation_continues_from_its_finished_cells(tmp_path, monkeypatch, 
                                          "--no-progress", "--densities", "10", "--out", str(out)], capsys, "--out", "trials")
 
 
+def test_the_cells_of_a_builtin_walk_that_changed_run_again(tmp_path, monkeypatch, capsys):
+    from semloco.scripted import PlannedWalk
+
+    out = tmp_path / "eval"
+    common = ["--policy", "planned-walk", "--densities", "10", "--out", str(out)] + EVAL
+    bench_cli.main(common)
+    ran = []
+    original = runner.run_trials
+    monkeypatch.setattr(runner, "run_trials", lambda *a, **k: ran.append(1) or original(*a, **k))
+    bench_cli.main(common)
+    assert ran == []                                             # the same walk: its cell is reused
+    # a new version of the code whose planned walk no longer detours around tall boxes
+    init = PlannedWalk.__init__
+    monkeypatch.setattr(PlannedWalk, "__init__", lambda self, *a, **k: init(self, *a, **{**k, "detour_height": None}))
+    bench_cli.main(common)
+    assert ran == [1]                                            # run again, not read from the old cell
+
+
 def test_results_are_written_after_each_cell_and_merge_refuses_unfinished_folders(tmp_path, monkeypatch, capsys):
     out = tmp_path / "eval"
     original, ran = runner.run_trials, []

@@ -494,3 +494,49 @@ def test_corridor_height_is_the_tallest_box_the_swing_passes_over():
     torch.testing.assert_close(got, torch.tensor([[0.12, 0.0, 0.0, 0.05]]))
     valid[0, 1] = False
     torch.testing.assert_close(corridor_height(start, end, boxes, height, valid)[0, 0], torch.tensor(0.08))
+
+
+def test_swing_detour_passes_tall_boxes_on_the_nearer_side():
+    from semloco.planning import swing_detour
+
+    # four swings of 20 cm along +x; a 10 cm tall box across each, placed differently
+    start = torch.tensor([[[0.0, 0.0], [0.0, 0.5], [0.0, -0.5], [0.0, 1.0]]], dtype=torch.float64)
+    end = start + torch.tensor([0.2, 0.0], dtype=torch.float64)
+    boxes = torch.tensor([[[0.08, -0.03, 0.12, 0.05],      # FL: more of it to the left → pass right
+                           [0.08, 0.46, 0.12, 0.52],       # FR: more of it to the right → pass left
+                           [0.08, -0.70, 0.12, -0.30],     # RL: 40 cm wide, past max_shift either way
+                           [0.08, 0.94, 0.12, 1.06]]],     # RR: only 4 cm tall
+                         dtype=torch.float64)
+    height = torch.tensor([[0.10, 0.10, 0.10, 0.04]], dtype=torch.float64)
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    got = swing_detour(start, end, boxes, height, valid, min_height=0.06, radius=0.04, max_shift=0.12)
+    # FL: right edge -0.03 - 0.04 (grown) → 7 cm to the right; FR: left edge 0.52 + 0.04 - 0.5 → 6 cm
+    expected = torch.tensor([[[0.0, -0.07], [0.0, 0.06], [0.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    torch.testing.assert_close(got, expected)
+    # a box that the grown corridor misses (5 cm beside the line, radius 4 cm) needs no detour
+    clear = torch.tensor([[[0.08, 0.09, 0.12, 0.20]]], dtype=torch.float64)
+    off = swing_detour(start[:, :1], end[:, :1], clear, height[:, :1], valid[:, :1], 0.06, 0.04, 0.12)
+    torch.testing.assert_close(off, torch.zeros(1, 1, 2, dtype=torch.float64))
+    # no boxes at all
+    none = swing_detour(start, end, torch.zeros(1, 0, 4, dtype=torch.float64), torch.zeros(1, 0, dtype=torch.float64),
+                        torch.zeros(1, 0, dtype=torch.bool), 0.06, 0.04, 0.12)
+    torch.testing.assert_close(none, torch.zeros_like(start))
+
+
+def test_swing_detour_rotates_with_the_scene():
+    from semloco.planning import swing_detour
+
+    # a square box (boxes are axis-aligned: rotate by a quarter turn, which keeps them so)
+    start = torch.tensor([[[0.0, 0.0]]], dtype=torch.float64)
+    end = torch.tensor([[[0.2, 0.02]]], dtype=torch.float64)
+    boxes = torch.tensor([[[0.08, -0.02, 0.12, 0.06]]], dtype=torch.float64)
+    height, valid = torch.full((1, 1), 0.1, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool)
+    base = swing_detour(start, end, boxes, height, valid, 0.06, 0.03, 0.15)
+    assert base.norm() > 0.04
+    quarter = lambda p: torch.stack([-p[..., 1], p[..., 0]], -1)  # noqa: E731
+    x0, y0, x1, y1 = boxes.unbind(-1)
+    turned_boxes = torch.stack([-y1, x0, -y0, x1], -1)
+    turned = swing_detour(quarter(start), quarter(end), turned_boxes, height, valid, 0.06, 0.03, 0.15)
+    torch.testing.assert_close(turned, quarter(base))
+    # the offset is perpendicular to the swing
+    assert abs(float((base * (end - start)).sum())) < 1e-12

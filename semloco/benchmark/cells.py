@@ -35,9 +35,16 @@ def cell_protocol(protocol: Protocol, seed: int) -> dict:
 
 
 def fingerprint(policy: EvalPolicy) -> dict:
-    """The policy's source and, for a checkpoint, the SHA-256 of its file."""
+    """The policy's source and a SHA-256: of the file for a checkpoint; for a built-in policy, of
+    what it does (its ``signature()``, with the gait and planner settings of its task), so that a
+    built-in walk changed by a new version of the code does not reuse the cells of the old one."""
     digest = None
-    if policy.source != "builtin" and Path(policy.source).is_file():
+    if policy.source == "builtin":
+        signature = getattr(policy.module, "signature", None)
+        text = "\n".join([signature() if callable(signature) else type(policy.module).__name__,
+                          repr(policy.task.gait), repr(policy.task.planner)])
+        digest = hashlib.sha256(text.encode()).hexdigest()
+    elif Path(policy.source).is_file():
         digest = hashlib.sha256(Path(policy.source).read_bytes()).hexdigest()
     return {"source": policy.source, "sha256": digest}
 
@@ -75,7 +82,8 @@ def check_cells(out: Path, protocol: Protocol, policies: list[EvalPolicy], seed:
 
     Raises ``ValueError`` naming ``--out`` when the folder holds an evaluation under another
     protocol (naming the fields), a cell of one of ``policies``' names from another checkpoint, or
-    an unreadable cell.
+    an unreadable cell. Cells of a built-in policy that then acted otherwise (another
+    :func:`fingerprint`) are not reused: they run again and are overwritten.
     """
     out = Path(out)
     want = cell_protocol(protocol, seed)
@@ -105,6 +113,8 @@ def check_cells(out: Path, protocol: Protocol, policies: list[EvalPolicy], seed:
             prints[policy.name] = fingerprint(policy)
         mine = prints[policy.name]
         same = mine["sha256"] == meta["sha256"] if mine["sha256"] or meta["sha256"] else mine["source"] == meta["source"]
+        if not same and policy.source == "builtin" and meta["source"] == "builtin":
+            continue  # an older version of the built-in walk: run its cell again
         if not same:
             raise ValueError(f"--out: {str(out)!r} holds results of another policy named {policy.name!r} "
                              f"({meta['source']}); name this one differently (NAME=PATH) or choose another --out")

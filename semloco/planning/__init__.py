@@ -13,6 +13,7 @@ from semloco.planning.footholds import (
     SwingCheck,
     box_collisions,
     corridor_height,
+    swing_detour,
     elevation_above_ground,
     map_collisions,
     predict_base_pose,
@@ -48,7 +49,7 @@ _TRANSFORMS = ("GaitClock", "GaitClockConfig", "BehaviourRanges", "FootholdPlann
 
 __all__ = [
     "BEHAVIOUR_DIM", "BEHAVIOUR_FIELDS", "TROT", "WALK_DIAGONAL_SEQUENCE", "WALK_LATERAL_SEQUENCE",
-    "BehaviourFields", "BehaviourParams", "FootholdSearch", "ReachCheck", "SwingCheck", "advance_phase", "box_collisions", "corridor_height",
+    "BehaviourFields", "BehaviourParams", "FootholdSearch", "ReachCheck", "SwingCheck", "advance_phase", "box_collisions", "corridor_height", "swing_detour",
     "elevation_above_ground", "foot_clocks", "foot_phases", "map_collisions", "nominal_footholds",
     "normalised_foot_phase", "pack_behaviour", "predict_base_pose", "raibert_footholds", "reach_vetoes",
     "search_footholds", "search_footholds_on_map", "split_behaviour", "swing_height_reference",

@@ -235,6 +235,53 @@ def corridor_height(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.T
     return tall.amax(-1) if tall.shape[-1] else torch.zeros(tall.shape[:-1], dtype=start_xy.dtype)
 
 
+def swing_detour(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tensor, height: torch.Tensor,
+                 box_valid: torch.Tensor, min_height: float, radius: float, max_shift: float) -> torch.Tensor:
+    """Sideways offset at mid-swing that takes a straight swing around the tall boxes it crosses.
+
+    A swing runs from ``start_xy`` to ``end_xy`` ``[..., L, 2]`` (world, m). Every valid box at least
+    ``min_height`` tall (m) whose footprint, grown by ``radius`` on every side, meets that segment
+    must be passed on one side: the offset, perpendicular to the swing, that clears all of them to
+    the left is the largest left extent of their grown footprints across the swing, to the right
+    the largest right extent. The smaller of the two is returned as a world vector ``[..., L, 2]``
+    (m); zero where no such box is crossed or where even the smaller offset exceeds ``max_shift``
+    (a box too wide to walk around: the swing stays straight). ``boxes [..., K, 4]`` world
+    footprints, ``height``, ``box_valid [..., K]``.
+    """
+    _check_boxes(boxes, box_valid)
+    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
+        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
+                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
+    if height.shape != box_valid.shape:
+        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
+    if not (radius >= 0 and max_shift >= 0):
+        raise ValueError(f"radius and max_shift must be >= 0, got {radius} and {max_shift}")
+    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
+    dtype = start_xy.dtype
+    d = end_xy - start_xy
+    length = d.norm(dim=-1, keepdim=True)
+    along_unit = d / length.clamp_min(1e-9)
+    left_unit = torch.stack([-along_unit[..., 1], along_unit[..., 0]], -1)
+    b = boxes.to(dtype)
+    x0, y0, x1, y1 = b.unbind(-1)
+    corners = torch.stack([torch.stack(c, -1) for c in ((x0, y0), (x1, y0), (x0, y1), (x1, y1))], -2)  # [..., K, 4, 2]
+    rel = corners[..., None, :, :, :] - start_xy[..., :, None, None, :]                        # [..., L, K, 4, 2]
+    along = (rel * along_unit[..., :, None, None, :]).sum(-1)
+    across = (rel * left_unit[..., :, None, None, :]).sum(-1)
+    a_lo, a_hi = along.amin(-1) - radius, along.amax(-1) + radius                             # [..., L, K]
+    c_lo, c_hi = across.amin(-1) - radius, across.amax(-1) + radius
+    tall = box_valid & (height.to(dtype) >= min_height)
+    crossed = tall[..., None, :] & (a_hi >= 0) & (a_lo <= length) & (c_lo <= 0) & (c_hi >= 0)
+    zero = torch.zeros((), dtype=dtype)
+    if crossed.shape[-1] == 0:
+        return torch.zeros_like(start_xy)
+    left = torch.where(crossed, c_hi, zero).amax(-1)                                          # >= 0
+    right = torch.where(crossed, c_lo, zero).amin(-1)                                         # <= 0
+    shift = torch.where(left <= -right, left, right)
+    shift = torch.where(shift.abs() <= max_shift, shift, zero)
+    return shift[..., None] * left_unit
+
+
 def _segments_meet_boxes(a: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     """Whether segments ``a + t·d``, ``t ∈ [0, 1]``, meet boxes ``[lo, hi]`` (slab test, boundary
     included); every argument ``[..., 2]``, broadcast → ``[...]``."""
