@@ -289,3 +289,16 @@ def test_planned_walk_needs_the_planner_keys():
         PlannedWalk()(state(2))
     with pytest.raises(ValueError, match="swing_feedback"):
         PlannedWalk(swing_feedback=-1.0)
+    with pytest.raises(ValueError, match="detour_height"):
+        PlannedWalk(detour_height=-0.01)
+
+
+def test_planned_walk_signature_tells_its_options_apart():
+    from semloco.scripted import PlannedWalk
+
+    walk = PlannedWalk()
+    assert walk.signature() == PlannedWalk().signature()
+    assert walk.signature() != PlannedWalk(detour_height=None).signature()
+    assert walk.with_config(frequency=2.0).options() == walk.options()
+    assert walk.signature() != walk.with_config(frequency=2.0).signature()
+    assert ScriptedWalk().signature() != ScriptedWalk(follow_planner=True).signature()
