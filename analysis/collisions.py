@@ -328,7 +328,7 @@ def main(argv=None) -> dict:
     print(format_table(rows))
     for policy, per in rows.items():
         for rho, r in per.items():
-            if r["C_benchmark"] is not None and r["C"] is not None and abs(r["C_benchmark"] - r["C"]) > 1e-6:
+            if r["C_benchmark"] is not None and r["C"] is not None and abs(r["C_benchmark"] - r["C"]) > 1e-3:
                 print(f"note: {policy} at {rho}: C here {r['C']:.2f} % vs the benchmark's {r['C_benchmark']:.2f} %")
     print(f"wrote {a.out / 'collisions.json'}, collisions.csv, collisions.png")
     return rows

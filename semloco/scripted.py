@@ -425,7 +425,7 @@ class PlannedWalk(ScriptedWalk):
     spare beyond the foot radius, at most ``max_detour``, applied with a ``√sin`` profile over the
     horizontal progress (full at mid-swing, zero at both ends, so lift-off and landing points do not
     move). Measured on the virtual track (ρ = 10, 40 trials, ``analysis/collisions.py``): C 11.1 →
-    7.4 % (swing collisions with boxes ≥ 8 cm tall 4.8 → 2.0 %), successes 95 → 82 %. Off with
+    7.4 % (swing collisions with boxes ≥ 8 cm tall 4.8 → 1.9 %), successes 95 → 82 %. Off with
     ``detour_height=None``.
 
     ``step_over=True`` raises each swing's apex over the tallest box on its straight way
