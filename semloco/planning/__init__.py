@@ -13,7 +13,6 @@ from semloco.planning.footholds import (
     SwingCheck,
     box_collisions,
     corridor_height,
-    swing_detour,
     elevation_above_ground,
     map_collisions,
     predict_base_pose,
@@ -21,6 +20,7 @@ from semloco.planning.footholds import (
     reach_vetoes,
     search_footholds,
     search_footholds_on_map,
+    swing_detour,
 )
 from semloco.planning.gait import (
     BEHAVIOUR_DIM,

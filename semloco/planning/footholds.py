@@ -240,8 +240,10 @@ def swing_detour(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tens
     """Sideways offset at mid-swing that takes a straight swing around the tall boxes it crosses.
 
     A swing runs from ``start_xy`` to ``end_xy`` ``[..., L, 2]`` (world, m). Every valid box at least
-    ``min_height`` tall (m) whose footprint, grown by ``radius`` on every side, meets that segment
-    must be passed on one side: the offset, perpendicular to the swing, that clears all of them to
+    ``min_height`` tall (m) whose footprint, grown by ``radius`` on every side, spans the swing's line
+    within its length (the footprint's extents along and across the swing, taken from its corners,
+    so a box at an angle to the swing counts by its bounding rectangle in the swing's frame) must be
+    passed on one side: the offset, perpendicular to the swing, that clears all of them to
     the left is the largest left extent of their grown footprints across the swing, to the right
     the largest right extent. The smaller of the two is returned as a world vector ``[..., L, 2]``
     (m); zero where no such box is crossed or where even the smaller offset exceeds ``max_shift``
