@@ -385,10 +385,14 @@ class ScriptedWalk(TensorDictModuleBase):
         """The constructor's keyword options besides the gait and the kinematics."""
         return {"follow_planner": self.follow_planner}
 
+    signature_version = 1
+    """Bumped by hand when the walk's behaviour changes without its gait or options changing."""
+
     def signature(self) -> str:
-        """What the walk does, as text: its class, gait and options (two walks with the same
-        signature act alike; the benchmark's cells of a built-in policy are keyed on it)."""
-        return f"{type(self).__name__}({self.config!r}, {self.options()!r})"
+        """What the walk does, as text: its class, version, gait and options (with the default
+        kinematic model, two walks with the same signature act alike; the benchmark's cells of a
+        built-in policy are keyed on it)."""
+        return f"{type(self).__name__}/v{self.signature_version}({self.config!r}, {self.options()!r})"
 
     def with_config(self, **changes) -> "ScriptedWalk":
         """A copy with some gait fields changed (the kinematics are shared)."""
@@ -424,7 +428,10 @@ class PlannedWalk(ScriptedWalk):
     smaller of the left and right offsets that pass every such box with ``detour_clearance`` to
     spare beyond the foot radius, at most ``max_detour``, applied with a ``√sin`` profile over the
     horizontal progress (full at mid-swing, zero at both ends, so lift-off and landing points do not
-    move). Measured on the virtual track (ρ = 10, 40 trials, ``analysis/collisions.py``): C 11.1 →
+    move; a box near either end is cleared by the smaller offset there, 0.77 of it a fifth of the
+    way). The offset is recomputed every step from the lift-off point and the current target, so a
+    target the planner moves mid-swing can move it too; boxes beside the straight way are not
+    checked against the offset path. Measured on the virtual track (ρ = 10, 40 trials, ``analysis/collisions.py``): C 11.1 →
     7.4 % (swing collisions with boxes ≥ 8 cm tall 4.8 → 1.9 %), successes 95 → 82 %. Off with
     ``detour_height=None``.
 
@@ -446,6 +453,7 @@ class PlannedWalk(ScriptedWalk):
     """
 
     swing_gravity_feedforward = True
+    signature_version = 2  # 2: swings detour around tall boxes
 
     def __init__(self, config: ScriptedWalkConfig = PLANNED_WALK_CONFIG, *,
                  kinematics: Go2Kinematics | None = None, swing_feedback: float = 0.7,

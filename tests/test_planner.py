@@ -513,7 +513,7 @@ def test_swing_detour_passes_tall_boxes_on_the_nearer_side():
     # FL: right edge -0.03 - 0.04 (grown) → 7 cm to the right; FR: left edge 0.52 + 0.04 - 0.5 → 6 cm
     expected = torch.tensor([[[0.0, -0.07], [0.0, 0.06], [0.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
     torch.testing.assert_close(got, expected)
-    # a box that the grown corridor misses (5 cm beside the line, radius 4 cm) needs no detour
+    # a box that the grown corridor misses (9 cm beside the line, its grown edge 5 cm) needs no detour
     clear = torch.tensor([[[0.08, 0.09, 0.12, 0.20]]], dtype=torch.float64)
     off = swing_detour(start[:, :1], end[:, :1], clear, height[:, :1], valid[:, :1], 0.06, 0.04, 0.12)
     torch.testing.assert_close(off, torch.zeros(1, 1, 2, dtype=torch.float64))
@@ -526,7 +526,7 @@ def test_swing_detour_passes_tall_boxes_on_the_nearer_side():
 def test_swing_detour_rotates_with_the_scene():
     from semloco.planning import swing_detour
 
-    # a square box (boxes are axis-aligned: rotate by a quarter turn, which keeps them so)
+    # boxes are axis-aligned: rotate by a quarter turn, which keeps them so
     start = torch.tensor([[[0.0, 0.0]]], dtype=torch.float64)
     end = torch.tensor([[[0.2, 0.02]]], dtype=torch.float64)
     boxes = torch.tensor([[[0.08, -0.02, 0.12, 0.06]]], dtype=torch.float64)

@@ -36,8 +36,9 @@ def cell_protocol(protocol: Protocol, seed: int) -> dict:
 
 def fingerprint(policy: EvalPolicy) -> dict:
     """The policy's source and a SHA-256: of the file for a checkpoint; for a built-in policy, of
-    what it does (its ``signature()``, with the gait and planner settings of its task), so that a
-    built-in walk changed by a new version of the code does not reuse the cells of the old one."""
+    what it does (its ``signature()``: class, version, gait and options, with the gait and planner
+    settings of its task), so that a built-in walk whose settings or version changed does not
+    reuse the cells of the old one (a code change must bump ``signature_version``)."""
     digest = None
     if policy.source == "builtin":
         signature = getattr(policy.module, "signature", None)
