@@ -302,3 +302,22 @@ def test_planned_walk_signature_tells_its_options_apart():
     assert walk.with_config(frequency=2.0).options() == walk.options()
     assert walk.signature() != walk.with_config(frequency=2.0).signature()
     assert ScriptedWalk().signature() != ScriptedWalk(follow_planner=True).signature()
+
+
+def test_planned_walk_detours_act_through_the_tall_boxes_only():
+    from semloco.scripted import PlannedWalk
+
+    detour, straight, unseeing = PlannedWalk(), PlannedWalk(detour_height=None), PlannedWalk()
+    env = make_scripted_env(detour.config, EnvConfig(num_envs=4, density=25.0, obstacle_mode="virtual", seed=3,
+                                                      nthread=1))
+    td = env.reset()
+    differ = 0
+    for _ in range(80):
+        a = detour(td.clone()).get("action")
+        b = straight(td.clone()).get("action")
+        # the same walk without the obstacle boxes in its input swings straight
+        torch.testing.assert_close(unseeing(td.clone().exclude(keys.OBSTACLE_AABB)).get("action"), b)
+        differ += int(not torch.equal(a, b))
+        td = env.step(td.set("action", a))["next"]
+    env.close()
+    assert differ > 5                                 # among 25 boxes/m² swings go around some
