@@ -219,13 +219,7 @@ def corridor_height(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.T
     test, boundary included). ``start_xy``, ``end_xy`` ``[..., L, 2]`` world (m); ``boxes [..., K, 4]``
     world footprints, ``height``, ``box_valid [..., K]`` → ``[..., L]`` (m).
     """
-    _check_boxes(boxes, box_valid)
-    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
-        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
-                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
-    if height.shape != box_valid.shape:
-        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
-    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
+    _check_swings(start_xy, end_xy, boxes, height, box_valid)
     a = start_xy[..., :, None, :]                                                  # [..., L, 1, 2]
     d = (end_xy - start_xy)[..., :, None, :]
     b = boxes[..., None, :, :].to(start_xy.dtype)                                  # [..., 1, K, 4]
@@ -250,15 +244,9 @@ def swing_detour(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tens
     (a box too wide to walk around: the swing stays straight). ``boxes [..., K, 4]`` world
     footprints, ``height``, ``box_valid [..., K]``.
     """
-    _check_boxes(boxes, box_valid)
-    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
-        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
-                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
-    if height.shape != box_valid.shape:
-        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
+    _check_swings(start_xy, end_xy, boxes, height, box_valid)
     if not (radius >= 0 and max_shift >= 0):
         raise ValueError(f"radius and max_shift must be >= 0, got {radius} and {max_shift}")
-    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
     dtype = start_xy.dtype
     d = end_xy - start_xy
     length = d.norm(dim=-1, keepdim=True)
@@ -282,6 +270,17 @@ def swing_detour(start_xy: torch.Tensor, end_xy: torch.Tensor, boxes: torch.Tens
     shift = torch.where(left <= -right, left, right)
     shift = torch.where(shift.abs() <= max_shift, shift, zero)
     return shift[..., None] * left_unit
+
+
+def _check_swings(start_xy, end_xy, boxes, height, box_valid) -> None:
+    """Shapes and finiteness of straight swings ``[..., L, 2]`` against boxes ``[..., K, 4]``."""
+    _check_boxes(boxes, box_valid)
+    if start_xy.shape != end_xy.shape or start_xy.shape[-1:] != (2,):
+        raise ValueError(f"start_xy and end_xy must have the same shape [..., L, 2], got "
+                         f"{tuple(start_xy.shape)} and {tuple(end_xy.shape)}")
+    if height.shape != box_valid.shape:
+        raise ValueError(f"height must have shape {tuple(box_valid.shape)}, got {tuple(height.shape)}")
+    _check_finite(start_xy=start_xy, end_xy=end_xy, boxes=boxes[box_valid], height=height[box_valid])
 
 
 def _segments_meet_boxes(a: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
