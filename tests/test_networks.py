@@ -28,8 +28,9 @@ def test_strided_conv_gradients_equal_pytorch(shape):
         assert torch.allclose(r, o, atol=1e-12), (r - o).abs().max()
 
 
-def test_map_encoder_training_path_equals_the_plain_modules():
-    enc = MapEncoder((3, 5), 4)
+@pytest.mark.parametrize("channels", [(3,), (3, 5), (2, 3, 4)])
+def test_map_encoder_training_path_equals_the_plain_modules(channels):
+    enc = MapEncoder(channels, 4)
     maps = torch.rand(6, 2, 30, 24)
     plain = enc.head(enc.conv(maps))
     plain.square().sum().backward()
@@ -42,6 +43,17 @@ def test_map_encoder_training_path_equals_the_plain_modules():
         assert torch.allclose(r, p.grad, rtol=1e-5, atol=1e-7)
     with torch.no_grad():
         assert torch.allclose(enc(maps), plain)
+
+
+@pytest.mark.parametrize("channels, grid", [((3,), (15, 12)), ((3, 5), (8, 6)), ((2, 3, 4), (4, 3))])
+def test_each_map_encoder_layer_halves_the_grid(channels, grid):
+    enc = MapEncoder(channels, 7)
+    convs = [m for m in enc.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == list(channels)
+    assert enc.head[1].in_features == channels[-1] * grid[0] * grid[1]
+    assert enc(torch.rand(2, 5, 2, 30, 24)).shape == (2, 5, 7)
+    with pytest.raises(ValueError, match="map_channels"):
+        NetworkConfig(map_channels=())
 
 
 def test_one_estimator_pass_serves_the_policy_and_the_regression_loss():

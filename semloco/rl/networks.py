@@ -37,12 +37,16 @@ class NetworkConfig:
     actor_hidden: tuple[int, ...] = (512, 256, 128)
     critic_hidden: tuple[int, ...] = (512, 256, 128)
     estimator_hidden: tuple[int, ...] = (256, 128)
-    map_channels: tuple[int, int] = (8, 16)
-    """Channels of the two strided 3×3 convolutions of the map encoder."""
+    map_channels: tuple[int, ...] = (8, 16)
+    """Channels of the map encoder's stride-2 3×3 convolutions, one entry per layer: ``(8, 16)``
+    gives two layers (30×24 → 15×12 → 8×6), ``(4,)`` one (30×24 → 15×12, then the linear head)."""
     map_features: int = 64
     map_encoder: str = "cnn"
     """``"cnn"``: :class:`MapEncoder` (the paper's kind); ``"linear"``: :class:`LinearMapEncoder`,
     one linear layer over the flattened maps, 6× cheaper forward + backward on a CPU."""
+    critic_map_encoder: str | None = None
+    """The critic's own map encoder (``critic_map_features="own"``): ``"cnn"`` or ``"linear"``;
+    ``None``: the same kind as the actor's (``map_encoder``)."""
     init_log_std: float = 0.0
     """log σ of the Gaussian at initialisation."""
     critic_map_features: str = "own"
@@ -56,12 +60,14 @@ class NetworkConfig:
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
-            if any(int(h) < 1 for h in getattr(self, name)):
-                raise ValueError(f"{name}: sizes must be >= 1")
+            if len(getattr(self, name)) == 0 or any(int(h) < 1 for h in getattr(self, name)):
+                raise ValueError(f"{name}: needs at least one size, each >= 1")
         if self.critic_map_features not in ("shared", "actor", "own"):
             raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'shared', 'actor' or 'own'")
-        if self.map_encoder not in ("cnn", "linear"):
-            raise ValueError(f"map_encoder: {self.map_encoder!r} is not 'cnn' or 'linear'")
+        for name in ("map_encoder", "critic_map_encoder"):
+            kind = getattr(self, name)
+            if kind not in ("cnn", "linear") and not (name == "critic_map_encoder" and kind is None):
+                raise ValueError(f"{name}: {kind!r} is not 'cnn' or 'linear'")
 
 
 def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:
@@ -80,18 +86,21 @@ def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequenti
 class MapEncoder(nn.Module):
     """Strided CNN: ``[N, 2, 30, 24]`` → ``[N, features]``.
 
-    Two stride-2 3×3 convolutions (30×24 → 15×12 → 8×6) keep single 5 cm cells visible to the
-    first layer; no pooling (pooling layers made a probe encoder 6× slower on a CPU). On a CPU the
-    convolutions' input gradient takes the sub-pixel route (:class:`_StridedConv`).
+    One stride-2 3×3 convolution (ELU) per entry of ``channels`` (30×24 → 15×12 → 8×6 …), then a
+    linear layer (ELU) over the flattened output. Stride 2 with a 3×3 kernel keeps single 5 cm
+    cells visible to the first layer; no pooling (pooling layers made a probe encoder 6× slower on
+    a CPU). On a CPU the input gradient of the second and later convolutions takes the sub-pixel
+    route (:class:`_StridedConv`); the first needs none (its input is the data), so with one layer
+    the backward pass is only weight gradients: ``channels=(4,)`` trains 2.5× faster than
+    ``(4, 8)`` (benchmarks/train_throughput.py --profile).
     """
 
-    def __init__(self, channels: tuple[int, int] = (8, 16), features: int = 64):
+    def __init__(self, channels: tuple[int, ...] = (8, 16), features: int = 64):
         super().__init__()
-        c1, c2 = channels
-        self.conv = nn.Sequential(
-            nn.Conv2d(2, c1, 3, stride=2, padding=1), nn.ELU(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.ELU(),
-        )
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip((2,) + tuple(channels[:-1]), channels):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.ELU()]
+        self.conv = nn.Sequential(*layers)
         with torch.no_grad():
             flat = self.conv(torch.zeros(1, 2, *MAP_SHAPE)).numel()
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, features), nn.ELU())
@@ -123,9 +132,9 @@ class LinearMapEncoder(nn.Module):
         return self.head(maps.flatten(-3))
 
 
-def make_map_encoder(config: NetworkConfig) -> nn.Module:
-    """The map encoder ``config.map_encoder`` names."""
-    if config.map_encoder == "linear":
+def make_map_encoder(config: NetworkConfig, kind: str | None = None) -> nn.Module:
+    """The map encoder ``kind`` names (default: ``config.map_encoder``)."""
+    if (kind or config.map_encoder) == "linear":
         return LinearMapEncoder(config.map_features)
     return MapEncoder(config.map_channels, config.map_features)
 
@@ -272,7 +281,7 @@ class Critic(nn.Module):
         self.own_encoder = config.critic_map_features == "own"
         self.detach_features = config.critic_map_features == "actor"
         if self.own_encoder:
-            self.encoder = make_map_encoder(config)
+            self.encoder = make_map_encoder(config, config.critic_map_encoder)
         self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1)
 
     def vector(self, command, behaviour, proprio, critic_state) -> torch.Tensor:
