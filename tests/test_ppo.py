@@ -241,3 +241,36 @@ def test_trajectory_episodes_join_batches_by_trajectory_id():
     assert out["episode_length"] == pytest.approx((2 + 2 + 5) / 3)
     assert out["fall_rate"] == pytest.approx(1 / 3)
     assert tr.running == {7: (11.0, 3.0)}
+
+
+def test_a_stale_batch_is_reweighted_to_the_proximal_policy():
+    """Asynchronous collection: the log-probabilities the loss divides by become the learner's
+    (the proximal policy's), and each advantage is weighted by π_prox / π_behav, clipped at
+    ``max_importance_weight``; a batch the current policy collected is left as it was."""
+    trainer, cfg = _tiny_trainer()
+    try:
+        data = next(trainer._iterator).copy()
+        data["next", "reward"] = data["next", "reward"] * cfg.ppo.reward_scale
+        trainer.gae(data)
+    finally:
+        trainer.close()
+    key = trainer.loss.tensor_keys.sample_log_prob
+    flat = data.reshape(-1).select(*trainer._loss_keys, strict=False).clone()
+    fresh = flat.clone()
+    metrics = trainer._reweight_to_proximal(fresh, chunk=5)  # chunks need not divide the batch
+    torch.testing.assert_close(fresh[key], flat[key], rtol=0, atol=1e-5)  # the acting policy is the learner's
+    torch.testing.assert_close(fresh["advantage"], flat["advantage"], rtol=1e-5, atol=1e-6)
+    assert metrics["staleness_kl"] == pytest.approx(0.0, abs=1e-5)
+
+    size = flat.shape[0]
+    shift = torch.where(torch.arange(size) % 2 == 0, math.log(1.5), math.log(4.0))  # π_prox / π_behav
+    stale = flat.clone()
+    stale[key] = flat[key] - shift
+    metrics = trainer._reweight_to_proximal(stale, chunk=size)
+    torch.testing.assert_close(stale[key], flat[key], rtol=0, atol=1e-5)
+    weight = torch.where(torch.arange(size) % 2 == 0, 1.5, cfg.ppo.max_importance_weight)[:, None]
+    torch.testing.assert_close(stale["advantage"], flat["advantage"] * weight, rtol=1e-4, atol=1e-6)
+    assert metrics["importance_weight_clipped"] == pytest.approx(0.5, abs=1 / size)
+    assert metrics["staleness_kl"] == pytest.approx(-float(shift.mean()), rel=1e-4)
+    with pytest.raises(ValueError, match="max_importance_weight"):
+        PPOConfig(max_importance_weight=0.5)

@@ -59,11 +59,16 @@ class PPOConfig:
     reward_scale: float = 0.02
     """Rewards are multiplied by this before GAE (the policy dt, as legged_gym does), so that
     returns, values and the critic's loss stay of order 1 next to the policy loss."""
+    max_importance_weight: float = 2.0
+    """Asynchronous collection: clip of π_prox / π_behav, the weight of each advantage when the
+    batch was collected one update behind (:meth:`PPOTrainer._reweight_to_proximal`)."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if not self.max_importance_weight >= 1.0:
+            raise ValueError(f"max_importance_weight must be >= 1, got {self.max_importance_weight}")
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError("gamma must lie in (0, 1] and lmbda in [0, 1]")
 
@@ -235,9 +240,10 @@ class PPOTrainer:
     ``workers`` > 1 steps ``num_envs / workers`` envs in each of that many processes (TorchRL's
     ``MultiSyncCollector``). ``async_collection`` runs the collector processes side by side with
     the learner (TorchRL's ``MultiAsyncCollector``): while one batch trains, the next is being
-    collected by the policy of before the update, so each batch is one update behind the learner.
-    PPO's ratio stays the importance ratio to the policy that acted: the loss divides by the
-    log-probabilities stored with the actions, i.e. those of the policy that collected them.
+    collected by the policy of before the update, so each batch is one to two updates behind the
+    learner (the new weights reach the collector in the middle of a batch). The update then
+    clips and measures KL against the learner's own policy and weights each advantage by the
+    importance ratio to the policy that acted (:meth:`_reweight_to_proximal`).
     Each iteration then trains on one process's batch (``num_envs / workers`` envs × T steps).
     """
 
@@ -397,6 +403,10 @@ class PPOTrainer:
         mb = size // ppo.minibatches
         # Only what the loss reads: the "next" half would be copied with every shuffle.
         flat = flat.select(*self._loss_keys, strict=False)
+        extra = {}
+        if self.async_collection:
+            with watch("proximal"):
+                extra = self._reweight_to_proximal(flat, mb)
         stats = []
         for _ in range(ppo.epochs):
             perm = torch.randperm(size, generator=self.generator).to(self.device)
@@ -422,11 +432,36 @@ class PPOTrainer:
         mean = torch.stack(stats).mean(0).tolist()
         out = dict(zip(self._LOGGED + ("grad_norm",), mean))
         out["approx_kl"] = out.pop("kl_approx")
+        out.update(extra)
         with torch.no_grad():
             out["explained_variance"] = explained_variance(flat["state_value"].reshape(-1),
                                                            flat["value_target"].reshape(-1))
             out["action_std"] = float(torch.exp(self.log_std_param).mean())
         return out
+
+    @torch.no_grad()
+    def _reweight_to_proximal(self, flat: TensorDictBase, chunk: int) -> dict[str, float]:
+        """Decoupled PPO for a batch collected one update behind (asynchronous collection): the
+        clipped ratio and the KL that adapts the learning rate are taken to the *proximal* policy,
+        the learner's at the start of this update, instead of the behaviour policy that acted, and
+        each advantage is weighted by π_prox / π_behav (clipped to ``max_importance_weight``), the
+        importance weight between the two. Without it the clip and the KL see the previous update
+        once more: the learning rate halved and stage 1 had not walked after 0.7 M env steps that
+        the synchronous trainer walks in 0.3–0.4 M (README). In place on ``flat``; returns metrics."""
+        key = self.loss.tensor_keys.sample_log_prob
+        behaviour = flat.get(key)
+        parts = []
+        for start in range(0, flat.shape[0], chunk):  # minibatch-sized passes stay in cache
+            td = flat[start:start + chunk].select(*self.actor_net.in_keys)
+            parts.append(self.policy.get_dist(td).log_prob(flat.get("action")[start:start + chunk]))
+        proximal = torch.cat(parts).reshape(behaviour.shape)
+        log_w = proximal - behaviour
+        weight = log_w.exp().clamp(max=self.ppo.max_importance_weight)
+        flat.set(key, proximal)
+        advantage = flat.get("advantage")
+        flat.set("advantage", advantage * weight.reshape(*weight.shape, *([1] * (advantage.ndim - weight.ndim))))
+        return {"staleness_kl": float((-log_w).mean()), "importance_weight": float(weight.mean()),
+                "importance_weight_clipped": float((log_w.exp() > self.ppo.max_importance_weight).float().mean())}
 
     def _adapt_lr(self, kl: float) -> None:
         ppo = self.ppo
