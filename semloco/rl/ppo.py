@@ -445,9 +445,11 @@ class PPOTrainer:
         clipped ratio and the KL that adapts the learning rate are taken to the *proximal* policy,
         the learner's at the start of this update, instead of the behaviour policy that acted, and
         each advantage is weighted by π_prox / π_behav (clipped to ``max_importance_weight``), the
-        importance weight between the two. Without it the clip and the KL see the previous update
-        once more: the learning rate halved and stage 1 had not walked after 0.7 M env steps that
-        the synchronous trainer walks in 0.3–0.4 M (README). In place on ``flat``; returns metrics."""
+        importance weight between the two. Without it the clip and the KL also see the updates the
+        collector missed. Stage 1 of the cpu preset (benchmarks/learning_speed.py, README): without
+        it neither seed 0 nor seed 1 walked within 0.7 M env steps, with it seed 0 walked after
+        0.6 M (seed 1 not within 0.7 M); the synchronous trainer walks after 0.4 M and 0.3 M.
+        In place on ``flat``; returns metrics."""
         key = self.loss.tensor_keys.sample_log_prob
         behaviour = flat.get(key)
         parts = []
