@@ -240,8 +240,8 @@ class PPOTrainer:
     ``workers`` > 1 steps ``num_envs / workers`` envs in each of that many processes (TorchRL's
     ``MultiSyncCollector``). ``async_collection`` runs the collector processes side by side with
     the learner (TorchRL's ``MultiAsyncCollector``): while one batch trains, the next is being
-    collected by the policy of before the update, so each batch is one to two updates behind the
-    learner (the new weights reach the collector in the middle of a batch). The update then
+    collected by the policy of before the update: the new weights reach the collector in the
+    middle of a batch, so its first steps are one update behind the learner's policy. The update then
     clips and measures KL against the learner's own policy and weights each advantage by the
     importance ratio to the policy that acted (:meth:`_reweight_to_proximal`).
     Each iteration then trains on one process's batch (``num_envs / workers`` envs × T steps).
