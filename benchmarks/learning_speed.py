@@ -41,7 +41,8 @@ def main():
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks, workers=cfg.workers, async_collection=cfg.async_collection)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     fields = ("env_steps", "train_s", "probe_forward_velocity", "probe_fall_rate", "forward_velocity", "command_vx",
-              "fall_rate", "episode_return", "steps_per_s", "update_s", "approx_kl", "load_average")
+              "fall_rate", "episode_return", "steps_per_s", "update_s", "approx_kl", "load_average",
+              "staleness_kl", "importance_weight")  # the last two: asynchronous collection only
     with open(a.out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
@@ -58,7 +59,8 @@ def main():
                 f.flush()
                 print(f"{trainer.env_steps:>9,} steps {train_s:7.0f} s: probe {probe['probe_forward_velocity']:.2f} m/s, "
                       f"falls {probe['probe_fall_rate']:.2f}; train vx {m['forward_velocity']:.2f}/{m['command_vx']:.2f}, "
-                      f"{m['steps_per_s']:.0f} steps/s, load {_loadavg()}", flush=True)
+                      f"{m['steps_per_s']:.0f} steps/s, load {_loadavg()}"
+                      + (f", staleness KL {m['staleness_kl']:.4f}" if "staleness_kl" in m else ""), flush=True)
     trainer.close()
 
 

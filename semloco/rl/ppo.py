@@ -59,9 +59,12 @@ class PPOConfig:
     reward_scale: float = 0.02
     """Rewards are multiplied by this before GAE (the policy dt, as legged_gym does), so that
     returns, values and the critic's loss stay of order 1 next to the policy loss."""
+    proximal: bool = True
+    """Asynchronous collection: clip and measure KL against the learner's policy, weighting each
+    advantage by π_prox / π_behav (decoupled PPO, :meth:`PPOTrainer._reweight_to_proximal`);
+    ``False``: against the policy that acted, as plain PPO does. No effect on synchronous batches."""
     max_importance_weight: float = 2.0
-    """Asynchronous collection: clip of π_prox / π_behav, the weight of each advantage when the
-    batch was collected one update behind (:meth:`PPOTrainer._reweight_to_proximal`)."""
+    """Clip of π_prox / π_behav, the weight of each advantage under ``proximal``."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -404,7 +407,7 @@ class PPOTrainer:
         # Only what the loss reads: the "next" half would be copied with every shuffle.
         flat = flat.select(*self._loss_keys, strict=False)
         extra = {}
-        if self.async_collection:
+        if self.async_collection and ppo.proximal:
             with watch("proximal"):
                 extra = self._reweight_to_proximal(flat, mb)
         stats = []
