@@ -93,3 +93,7 @@ def test_the_linear_map_encoder_weighs_every_cell_of_both_maps():
     assert isinstance(Critic(cfg).encoder, LinearMapEncoder)
     with pytest.raises(ValueError, match="map_encoder"):
         NetworkConfig(map_encoder="mlp")
+    critic = Critic(NetworkConfig(map_features=4, critic_map_encoder="linear"))
+    assert isinstance(critic.encoder, LinearMapEncoder) and isinstance(Actor(NetworkConfig(map_features=4)).encoder, MapEncoder)
+    with pytest.raises(ValueError, match="critic_map_encoder"):
+        NetworkConfig(critic_map_encoder="linear", critic_map_features="actor")

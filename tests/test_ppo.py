@@ -271,6 +271,22 @@ def test_a_stale_batch_is_reweighted_to_the_proximal_policy():
     weight = torch.where(torch.arange(size) % 2 == 0, 1.5, cfg.ppo.max_importance_weight)[:, None]
     torch.testing.assert_close(stale["advantage"], flat["advantage"] * weight, rtol=1e-4, atol=1e-6)
     assert metrics["importance_weight_clipped"] == pytest.approx(0.5, abs=1 / size)
+    assert metrics["importance_weight"] == pytest.approx(float(weight.mean()), rel=1e-5)
     assert metrics["staleness_kl"] == pytest.approx(-float(shift.mean()), rel=1e-4)
+
+    # The learner moved on (its std grew by e^0.3): the proximal log-probabilities are the learner's,
+    # computed here from the stored means, and the caller's tensors are not written into.
+    with torch.no_grad():
+        trainer.log_std_param.add_(0.3)
+    moved = flat.clone()
+    advantage_before = moved["advantage"]
+    expected = torch.distributions.Normal(flat["loc"], flat["scale"] * math.exp(0.3)).log_prob(flat["action"]).sum(-1)
+    metrics = trainer._reweight_to_proximal(moved, chunk=7)
+    torch.testing.assert_close(moved[key], expected, rtol=1e-5, atol=1e-4)
+    weight = (expected - flat[key]).exp().clamp(max=cfg.ppo.max_importance_weight)
+    assert not torch.allclose(weight, torch.ones_like(weight), atol=1e-3)
+    torch.testing.assert_close(moved["advantage"], flat["advantage"] * weight[:, None], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(advantage_before, flat["advantage"], rtol=0, atol=0)
+    assert metrics["importance_weight"] == pytest.approx(float(weight.mean()), rel=1e-5)
     with pytest.raises(ValueError, match="max_importance_weight"):
         PPOConfig(max_importance_weight=0.5)

@@ -186,9 +186,11 @@ def test_asynchronous_collector_run_resumes_with_continuous_metrics(tmp_path):
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
     assert [int(r["env_steps_total"]) for r in rows] == [32, 64, 96, 128]
     assert summary["stages"]["rigid"]["env_steps"] == 128
-    for r in rows:  # the CleanRL-style diagnostics are there on every row
-        for key in ("approx_kl", "clip_fraction", "explained_variance", "steps_per_s", "time/loss"):
+    for r in rows:  # the CleanRL-style diagnostics are there on every row, and the batches' staleness
+        for key in ("approx_kl", "clip_fraction", "explained_variance", "steps_per_s", "time/loss",
+                    "staleness_kl", "importance_weight", "time/proximal"):
             assert math.isfinite(float(r[key])), key
+        assert 0.0 < float(r["importance_weight"]) <= 2.0
 
 
 def test_cpu_long_preset_splits_its_hours_as_the_cpu_preset_splits_its_minutes():

@@ -64,6 +64,9 @@ class NetworkConfig:
                 raise ValueError(f"{name}: needs at least one size, each >= 1")
         if self.critic_map_features not in ("shared", "actor", "own"):
             raise ValueError(f"critic_map_features: {self.critic_map_features!r} is not 'shared', 'actor' or 'own'")
+        if self.critic_map_encoder is not None and self.critic_map_features != "own":
+            raise ValueError(f"critic_map_encoder: the critic reads the actor's map features "
+                             f"(critic_map_features={self.critic_map_features!r}); it has no encoder of its own")
         for name in ("map_encoder", "critic_map_encoder"):
             kind = getattr(self, name)
             if kind not in ("cnn", "linear") and not (name == "critic_map_encoder" and kind is None):
@@ -91,8 +94,8 @@ class MapEncoder(nn.Module):
     cells visible to the first layer; no pooling (pooling layers made a probe encoder 6× slower on
     a CPU). On a CPU the input gradient of the second and later convolutions takes the sub-pixel
     route (:class:`_StridedConv`); the first needs none (its input is the data), so with one layer
-    the backward pass is only weight gradients: ``channels=(4,)`` trains 2.5× faster than
-    ``(4, 8)`` (benchmarks/train_throughput.py --profile).
+    the backward pass is only weight gradients: forward + backward of ``channels=(4,)`` took
+    11.0 ms per minibatch of 1 536 against 22.9 ms for ``(4, 8)`` (thread CPU time, one torch thread).
     """
 
     def __init__(self, channels: tuple[int, ...] = (8, 16), features: int = 64):

@@ -449,10 +449,13 @@ class PPOTrainer:
         the learner's at the start of this update, instead of the behaviour policy that acted, and
         each advantage is weighted by π_prox / π_behav (clipped to ``max_importance_weight``), the
         importance weight between the two. Without it the clip and the KL also see the updates the
-        collector missed. Stage 1 of the cpu preset (benchmarks/learning_speed.py, README): without
-        it neither seed 0 nor seed 1 walked within 0.7 M env steps, with it seed 0 walked after
-        0.6 M (seed 1 not within 0.7 M); the synchronous trainer walks after 0.4 M and 0.3 M.
-        In place on ``flat``; returns metrics."""
+        collector missed. The loss then standardises the weighted advantages per minibatch (TorchRL's
+        ``normalize_advantage``), so the weight acts before the standardisation; the weights stay
+        within about 1 % of 1 on average in stage 1 (``importance_weight``). Stage 1 of the cpu
+        preset (benchmarks/learning_speed.py, README): without it no seed walked within 0.7 M env
+        steps; with it one seed of two walked after 0.6 M, in pairs and alone on the cores alike;
+        the synchronous trainer walks after 0.3–0.4 M. Sets new entries in ``flat`` (the tensors
+        it held are not written into); returns metrics."""
         key = self.loss.tensor_keys.sample_log_prob
         behaviour = flat.get(key)
         parts = []
