@@ -67,10 +67,10 @@ class NetworkConfig:
         if self.critic_map_encoder is not None and self.critic_map_features != "own":
             raise ValueError(f"critic_map_encoder: the critic reads the actor's map features "
                              f"(critic_map_features={self.critic_map_features!r}); it has no encoder of its own")
-        for name in ("map_encoder", "critic_map_encoder"):
-            kind = getattr(self, name)
-            if kind not in ("cnn", "linear") and not (name == "critic_map_encoder" and kind is None):
-                raise ValueError(f"{name}: {kind!r} is not 'cnn' or 'linear'")
+        if self.map_encoder not in ("cnn", "linear"):
+            raise ValueError(f"map_encoder: {self.map_encoder!r} is not 'cnn' or 'linear'")
+        if self.critic_map_encoder not in (None, "cnn", "linear"):
+            raise ValueError(f"critic_map_encoder: {self.critic_map_encoder!r} is not None, 'cnn' or 'linear'")
 
 
 def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:

@@ -444,7 +444,7 @@ class PPOTrainer:
 
     @torch.no_grad()
     def _reweight_to_proximal(self, flat: TensorDictBase, chunk: int) -> dict[str, float]:
-        """Decoupled PPO for a batch collected one update behind (asynchronous collection): the
+        """Decoupled PPO for a batch collected partly one update behind (asynchronous collection): the
         clipped ratio and the KL that adapts the learning rate are taken to the *proximal* policy,
         the learner's at the start of this update, instead of the behaviour policy that acted, and
         each advantage is weighted by π_prox / π_behav (clipped to ``max_importance_weight``), the
@@ -463,13 +463,14 @@ class PPOTrainer:
             td = flat[start:start + chunk].select(*self.actor_net.in_keys)
             parts.append(self.policy.get_dist(td).log_prob(flat.get("action")[start:start + chunk]))
         proximal = torch.cat(parts).reshape(behaviour.shape)
-        log_w = proximal - behaviour
-        weight = log_w.exp().clamp(max=self.ppo.max_importance_weight)
+        log_ratio = proximal - behaviour
+        ratio = log_ratio.exp()
+        weight = ratio.clamp(max=self.ppo.max_importance_weight)
         flat.set(key, proximal)
         advantage = flat.get("advantage")
         flat.set("advantage", advantage * weight.reshape(*weight.shape, *([1] * (advantage.ndim - weight.ndim))))
-        return {"staleness_kl": float((-log_w).mean()), "importance_weight": float(weight.mean()),
-                "importance_weight_clipped": float((log_w.exp() > self.ppo.max_importance_weight).float().mean())}
+        return {"staleness_kl": float((-log_ratio).mean()), "importance_weight": float(weight.mean()),
+                "importance_weight_clipped": float((ratio > self.ppo.max_importance_weight).float().mean())}
 
     def _adapt_lr(self, kl: float) -> None:
         ppo = self.ppo
