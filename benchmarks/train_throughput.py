@@ -125,6 +125,7 @@ class LegacyTrainer(PPOTrainer):
                                 clip_value=ppo.clip_value)
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=self.value, average_gae=False)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
+        self._actor_loss, self._critic_thread = None, None  # the update in one thread
         self.optimizer = torch.optim.Adam(self._params, lr=ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
         self.frames_per_batch = self.num_envs * ppo.steps_per_env
@@ -334,20 +335,26 @@ def optimizer_rows(new: PPOTrainer, reps: int) -> list[tuple[str, float]]:
 
 def run_profile(task, cfg, a) -> None:
     before_ppo = replace(cfg.ppo, epochs=a.before_epochs) if a.before_epochs else cfg.ppo
-    trainers = {"before": LegacyTrainer(task, before_ppo, cfg.networks), "after": PPOTrainer(task, cfg.ppo, cfg.networks)}
+    # "after": the update in one thread, so that each part's time is its own; "beside": the same
+    # with the critic's loss and backward pass in a second thread (ppo.critic_beside_actor), whose
+    # parts overlap (its "loss forward" is the actor's, its "backward" includes the wait).
+    trainers = {"before": LegacyTrainer(task, before_ppo, cfg.networks),
+                "after": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=False), cfg.networks),
+                "beside": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=True), cfg.networks)}
     clock = time.process_time if a.clock == "cpu" else time.perf_counter
     parts = profile_iterations(trainers, a.iterations, clock)
     batch_n = cfg.num_envs * cfg.ppo.steps_per_env
     unit = "CPU seconds of the process (all its threads)" if a.clock == "cpu" else "wall-clock seconds"
-    print(f"\nper iteration of {batch_n} steps, {unit}, median of {a.iterations}, the two trainers alternating; "
+    print(f"\nper iteration of {batch_n} steps, {unit}, median of {a.iterations}, the trainers alternating; "
           f"before: {before_ppo.epochs} epochs × {before_ppo.minibatches} minibatches, after: {cfg.ppo.epochs} × "
-          f"{cfg.ppo.minibatches}:")
-    print(f"{'part':<40} {'before s':>9} {'after s':>9} {'after/before':>12}")
+          f"{cfg.ppo.minibatches} in one thread, beside: after with the critic in a second thread:")
+    print(f"{'part':<40} {'before s':>9} {'after s':>9} {'after/before':>12} {'beside s':>9}")
     for key, label in PARTS:
-        b, f = parts["before"][key], parts["after"][key]
-        print(f"{label:<40} {b:>9.3f} {f:>9.3f} {f / b if b > 0 else float('nan'):>12.2f}")
-    b, f = batch_n / parts["before"]["wall"], batch_n / parts["after"]["wall"]
-    print(f"training, wall clock: before {b:.0f} steps/s, after {f:.0f} steps/s: {f / b:.2f}×")
+        b, f, c = parts["before"][key], parts["after"][key], parts["beside"][key]
+        print(f"{label:<40} {b:>9.3f} {f:>9.3f} {f / b if b > 0 else float('nan'):>12.2f} {c:>9.3f}")
+    b, f, c = (batch_n / parts[k]["wall"] for k in ("before", "after", "beside"))
+    print(f"training, wall clock: before {b:.0f} steps/s, after {f:.0f} steps/s ({f / b:.2f}×), "
+          f"beside {c:.0f} steps/s ({c / b:.2f}×)")
 
     new = trainers["after"]
     data = next(new._iterator)  # one more batch, advantages for a real minibatch
@@ -468,7 +475,7 @@ def main():
         if i > 0:
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
-    update_cpu = update_thread_time(trainer, a.iterations)
+    update_cpu = update_cpu_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
     bare.close()
@@ -482,28 +489,29 @@ def main():
     print(f"{'collector + policy network':<34} {r_collect:>10.0f} {r_collect / r_ref:>10.2f}")
     print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
-          f"{t_update:.2f} s wall clock, {update_cpu:.2f} s of thread CPU time; {torch.get_num_threads()} "
-          f"torch thread(s); load average {_loadavg()}")
+          f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
+          f"torch thread(s), critic beside actor: {trainer._actor_loss is not None}; load average {_loadavg()}")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:
         run_collectors(task, cfg, a, r_ref)
 
 
-def update_thread_time(trainer: PPOTrainer, reps: int) -> float:
-    """Median CPU seconds of the learner's thread for one update (GAE, epochs, normalisers) of a
-    collected batch: what the update costs on a core of its own, whatever else runs on the machine
-    (one torch thread computes in the calling thread)."""
+def update_cpu_time(trainer: PPOTrainer, reps: int) -> float:
+    """Median CPU seconds of this process (all its threads: the learner's and, with
+    ``ppo.critic_beside_actor``, the critic's) for one update (GAE, epochs, normalisers) of a
+    collected batch: what the update costs, whatever else runs on the machine (the in-process
+    collector is idle meanwhile)."""
     data = next(trainer._iterator).copy()
     data["next", "reward"] = data["next", "reward"] * trainer.ppo.reward_scale
     out = []
     for _ in range(reps):
         d = data.copy()
-        t = time.thread_time()
-        trainer.gae(d)
+        t = time.process_time()
+        trainer._advantage(d)
         trainer._update(d.reshape(-1))
         trainer._update_normalizers(d)
-        out.append(time.thread_time() - t)
+        out.append(time.process_time() - t)
     return median(out)
 
 

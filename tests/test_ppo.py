@@ -149,18 +149,22 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_ma
     """The shifted values (next state = the following root state unless the episode ended) equal
     TorchRL's GAE evaluating the critic on every root and next state, time-outs included (a critic
     on the actor's map features: those the policy stored, or recomputed for the next states)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from torchrl.objectives.value import GAE
 
     trainer, cfg = _tiny_trainer(critic_maps)
     try:
         data = next(trainer._iterator).copy()
         assert data["next", "truncated"][:, :-1].any()  # 5-step episodes: resets inside the batch
-        ref = data.clone()
+        ref, beside = data.clone(), data.clone()
         trainer.gae(data)
+        trainer.gae(beside, ThreadPoolExecutor(1))  # half the envs' critic pass in another thread
         with torch.no_grad():
             GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.lmbda, value_network=trainer.value, average_gae=False)(ref)
         for key in ("state_value", ("next", "state_value"), "advantage", "value_target"):
             assert torch.allclose(data[key], ref[key], atol=1e-6), key
+            assert torch.equal(beside[key], data[key]), key
     finally:
         trainer.close()
 
@@ -218,6 +222,40 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
     for key in ("approx_kl", "clip_fraction", "explained_variance", "estimator_mse", "grad_norm", "entropy"):
         assert math.isfinite(metrics[key]), key
+
+
+def test_the_critic_beside_the_actor_gives_the_sequential_update():
+    """``ppo.critic_beside_actor``: the critic's loss and backward pass in a second thread move the
+    parameters exactly as one backward pass of the summed loss does, and log the same losses."""
+    seq, _ = _tiny_trainer("own", ("ppo.critic_beside_actor=false",))
+    par, _ = _tiny_trainer("own")
+    try:
+        assert seq._actor_loss is None and par._actor_loss is not None
+        par.policy.load_state_dict(seq.policy.state_dict())
+        par.value.load_state_dict(seq.value.state_dict())
+        data = next(seq._iterator).copy()
+        seq.gae(data)
+        flat = data.reshape(-1).select(*seq._loss_keys, strict=False)
+        par.generator.set_state(seq.generator.get_state())
+        m_seq, m_par = seq._update(flat.clone()), par._update(flat.clone())
+        for a, b in zip(seq._params, par._params):
+            assert torch.allclose(a, b, rtol=1e-6, atol=1e-7), (a - b).abs().max()
+        assert seq.learning_rate == par.learning_rate
+        for key in ("loss_objective", "loss_critic", "loss_entropy", "approx_kl", "grad_norm"):
+            assert m_par[key] == pytest.approx(m_seq[key], rel=1e-5, abs=1e-8), key
+    finally:
+        seq.close()
+        par.close()
+
+
+@pytest.mark.parametrize("critic_maps", ["actor", "shared"])
+def test_a_critic_on_the_actors_map_features_is_updated_in_the_actors_thread(critic_maps):
+    trainer, _ = _tiny_trainer(critic_maps)
+    try:
+        assert trainer._actor_loss is None  # it reads (and, shared, trains) the actor pass's features
+        assert math.isfinite(trainer.iteration()["loss_critic"])
+    finally:
+        trainer.close()
 
 
 def test_trajectory_episodes_join_batches_by_trajectory_id():

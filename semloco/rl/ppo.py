@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
@@ -65,6 +66,10 @@ class PPOConfig:
     ``False``: against the policy that acted, as plain PPO does. No effect on synchronous batches."""
     max_importance_weight: float = 2.0
     """Clip of π_prox / π_behav, the weight of each advantage under ``proximal``."""
+    critic_beside_actor: bool = True
+    """On a CPU, run the critic's loss and backward pass in a second thread beside the actor's, with
+    torch's op threads as set (same gradients; only for a critic with its own map encoder,
+    ``networks.critic_map_features="own"``). During a synchronous update the sim's core idles."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -92,10 +97,18 @@ class Advantage:
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=None, average_gae=False)
 
     @torch.no_grad()
-    def __call__(self, data: TensorDictBase) -> TensorDictBase:
+    def __call__(self, data: TensorDictBase, executor: ThreadPoolExecutor | None = None) -> TensorDictBase:
+        """``executor``: runs the critic on half the envs' root states beside this thread's half."""
         in_keys = list(self.value_module.in_keys) + list(getattr(self.value_module, "optional_keys", []))
         nxt = data.get("next")
-        value = self.value_module(data.select(*in_keys, strict=False)).get("state_value")
+        roots = data.select(*in_keys, strict=False)
+        if executor is not None and roots.shape[0] > 1:
+            half = roots.shape[0] // 2
+            first = executor.submit(self._values, roots[:half])
+            rest = self._values(roots[half:])
+            value = torch.cat([first.result(), rest])
+        else:
+            value = self._values(roots)
         own = nxt.get("done").reshape(value.shape[:-1]).clone()
         own[..., -1] = True
         next_value = torch.empty_like(value)
@@ -104,6 +117,10 @@ class Advantage:
         data.set("state_value", value)
         data.set(("next", "state_value"), next_value)
         return self.gae(data)
+
+    @torch.no_grad()  # also in a worker thread (grad mode is per thread)
+    def _values(self, states: TensorDictBase) -> torch.Tensor:
+        return self.value_module(states).get("state_value")
 
 
 def make_advantage(value_module, ppo: PPOConfig) -> Advantage:
@@ -248,6 +265,7 @@ class PPOTrainer:
     clips and measures KL against the learner's own policy and weights each advantage by the
     importance ratio to the policy that acted (:meth:`_reweight_to_proximal`).
     Each iteration then trains on one process's batch (``num_envs / workers`` envs × T steps).
+    On a CPU the critic's half of the update runs in a thread of its own (``ppo.critic_beside_actor``).
     """
 
     def __init__(self, task: TaskConfig, ppo: PPOConfig = PPOConfig(), networks: NetworkConfig = NetworkConfig(),
@@ -267,6 +285,12 @@ class PPOTrainer:
         self.loss = self._make_loss()
         self.gae = make_advantage(self.value, ppo)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
+        self._actor_loss, self._critic_thread = None, None
+        # A critic on the actor's map features reads them from the actor's pass (and, "shared", trains
+        # the actor's CNN through them): it stays in the actor's thread.
+        shared = {id(p) for p in self.policy.parameters()} & {id(p) for p in self.value.parameters()}
+        if ppo.critic_beside_actor and self.critic_net.own_encoder and not shared and self.device.type == "cpu":
+            self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
         envs_per_batch = self.num_envs // workers if async_collection else self.num_envs
@@ -286,12 +310,14 @@ class PPOTrainer:
     clock = staticmethod(time.perf_counter)
     """Clock of the ``time/<part>`` metrics (benchmarks set ``time.process_time``)."""
 
-    def _make_loss(self) -> SemLocoPPOLoss:
+    def _make_loss(self, critic: bool = True) -> SemLocoPPOLoss:
+        """The PPO loss (``critic=False``: without the critic's term, which :meth:`_critic_step` adds)."""
         ppo = self.ppo
         # functional=False: the loss calls the modules with their own parameters instead of swapping
         # in a functional copy on every call.
         return SemLocoPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
-                              critic_coeff=ppo.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
+                              critic_coeff=ppo.critic_coeff if critic else None, loss_critic_type="l2",
+                              normalize_advantage=True,
                               clip_value=ppo.clip_value, estimator_coeff=ppo.estimator_coeff, functional=False)
 
     def _make_optimizer(self, params, lr: float) -> torch.optim.Optimizer:
@@ -358,7 +384,7 @@ class PPOTrainer:
         with watch("gae"), torch.no_grad():
             data = data.copy().to(self.device)  # new keys go into this copy, not into the collector's buffer
             data["next", "reward"] = data["next", "reward"] * self.ppo.reward_scale
-            self.gae(data)
+            self._advantage(data)
         update = self._update(data.reshape(-1), watch)
         with watch("normalizers"):
             self._update_normalizers(data)
@@ -418,15 +444,25 @@ class PPOTrainer:
                     # index_select copies whole rows: 2× faster than advanced indexing on the maps
                     idx = perm[k * mb:(k + 1) * mb]
                     batch = flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
-                with watch("loss"):
-                    losses = self.loss(batch)
-                    total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
-                        + losses["loss_estimator"]
+                if self._actor_loss is not None:
+                    self.optimizer.zero_grad(set_to_none=True)
+                    critic = self._critic_pool().submit(self._critic_step, batch)
+                    with watch("loss"):  # the actor's part; the critic's runs beside it
+                        losses = self._actor_loss(batch)
+                        total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
+                    with watch("backward"):  # and the wait for the critic's thread
+                        total.backward()
+                        losses.set("loss_critic", critic.result())
+                else:
+                    with watch("loss"):
+                        losses = self.loss(batch)
+                        total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] \
+                            + losses["loss_estimator"]
+                    with watch("backward"):
+                        self.optimizer.zero_grad(set_to_none=True)
+                        total.backward()
                 # Sample estimate of KL(old ‖ current) on this minibatch, before its step.
                 kl = float(losses["kl_approx"])
-                with watch("backward"):
-                    self.optimizer.zero_grad(set_to_none=True)
-                    total.backward()
                 with watch("optimizer"):
                     grad_norm = torch.nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm, foreach=True)
                     self.optimizer.step()
@@ -441,6 +477,25 @@ class PPOTrainer:
                                                            flat["value_target"].reshape(-1))
             out["action_std"] = float(torch.exp(self.log_std_param).mean())
         return out
+
+    def _advantage(self, data: TensorDictBase) -> TensorDictBase:
+        """GAE of a collected batch (the critic's pass split over two threads with ``critic_beside_actor``)."""
+        if self._actor_loss is None:
+            return self.gae(data)
+        return self.gae(data, self._critic_pool())
+
+    def _critic_pool(self) -> ThreadPoolExecutor:
+        if self._critic_thread is None:
+            self._critic_thread = ThreadPoolExecutor(1, thread_name_prefix="critic", initializer=torch.set_num_threads,
+                                                     initargs=(torch.get_num_threads(),))
+        return self._critic_thread
+
+    def _critic_step(self, batch: TensorDictBase) -> torch.Tensor:
+        """The critic's loss on ``batch`` (``critic_coeff`` × clipped value loss) and its backward pass."""
+        loss, _, _ = self.loss.loss_critic(batch.clone(False))  # writes state_value into the clone only
+        loss = loss.mean()
+        loss.backward()
+        return loss.detach()
 
     @torch.no_grad()
     def _reweight_to_proximal(self, flat: TensorDictBase, chunk: int) -> dict[str, float]:
@@ -532,6 +587,9 @@ class PPOTrainer:
     def close(self) -> None:
         threads = torch.get_num_threads()
         self.collector.shutdown()
+        if self._critic_thread is not None:
+            self._critic_thread.shutdown()
+            self._critic_thread = None
         # A multi-process collector's shutdown raises this process's torch threads (to the cores'
         # count): several times slower updates when other jobs share the cores.
         torch.set_num_threads(threads)
