@@ -39,21 +39,31 @@ def main():
     torch.manual_seed(cfg.seed)
     task = cfg.stage_task(0)
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks, workers=cfg.workers, async_collection=cfg.async_collection)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        train_and_probe(trainer, task, a.out, steps=a.steps, probe_every=a.probe_every,
+                        probe_seconds=a.probe_seconds, probe_envs=min(64, cfg.num_envs))
+    finally:
+        trainer.close()
+
+
+def train_and_probe(trainer: PPOTrainer, task, out: Path, *, steps: int, probe_every: int, probe_seconds: float,
+                    probe_envs: int) -> None:
+    """Train ``trainer`` for ``steps`` env steps, probing its policy every ``probe_every`` (CSV at ``out``)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
     fields = ("env_steps", "train_s", "probe_forward_velocity", "probe_fall_rate", "forward_velocity", "command_vx",
               "fall_rate", "episode_return", "steps_per_s", "update_s", "approx_kl", "load_average",
               "staleness_kl", "importance_weight")  # the last two: asynchronous collection only
-    with open(a.out, "w", newline="") as f:
+    with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
-        train_s, next_probe, m = 0.0, a.probe_every, {}
-        while trainer.env_steps < a.steps:
+        train_s, next_probe, m = 0.0, probe_every, {}
+        while trainer.env_steps < steps:
             t = time.perf_counter()
             m = trainer.iteration()
             train_s += time.perf_counter() - t
-            if trainer.env_steps >= next_probe or trainer.env_steps >= a.steps:
-                next_probe += a.probe_every
-                probe = velocity_probe(trainer.policy, task, num_envs=min(64, cfg.num_envs), seconds=a.probe_seconds)
+            if trainer.env_steps >= next_probe or trainer.env_steps >= steps:
+                next_probe += probe_every
+                probe = velocity_probe(trainer.policy, task, num_envs=probe_envs, seconds=probe_seconds)
                 row = {**m, **probe, "train_s": round(train_s, 1), "load_average": _loadavg()}
                 w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
                 f.flush()
@@ -61,7 +71,6 @@ def main():
                       f"falls {probe['probe_fall_rate']:.2f}; train vx {m['forward_velocity']:.2f}/{m['command_vx']:.2f}, "
                       f"{m['steps_per_s']:.0f} steps/s, load {_loadavg()}"
                       + (f", staleness KL {m['staleness_kl']:.4f}" if "staleness_kl" in m else ""), flush=True)
-    trainer.close()
 
 
 def _loadavg() -> str:

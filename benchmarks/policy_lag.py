@@ -1,0 +1,77 @@
+"""Is the asynchronous trainer's slow learning the policy lag, or the collector processes?
+
+    python benchmarks/policy_lag.py --seed 0 --out runs/lag_s0.csv              # lag 1, reweighted
+    python benchmarks/policy_lag.py --seed 0 --set ppo.proximal=false --out runs/lag_np_s0.csv
+
+Trains stage 1 of a preset like ``benchmarks/learning_speed.py`` (same probes, same CSV) with the
+in-process synchronous collector, except that the collector's policy is a copy that lags the
+learner by exactly one update: batch k + 1 is collected by the weights (and normalisers) the
+learner had before update k, as if collection of the next batch had run beside the update. The
+asynchronous collector lags by at most one update for part of each batch, so if this run learns as
+fast as the synchronous trainer the lag is not what slows the asynchronous one; if it learns as
+slowly, the lag is. ``ppo.proximal`` (default on) reweights the lagged batch to the learner's policy
+as the asynchronous trainer does (:meth:`PPOTrainer._reweight_to_proximal`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+
+import torch
+
+from learning_speed import train_and_probe
+from semloco.rl.config import apply_overrides, preset
+from semloco.rl.ppo import PPOTrainer
+
+
+class LaggedTrainer(PPOTrainer):
+    """:class:`PPOTrainer` whose in-process collector acts with the learner's previous weights."""
+
+    def __init__(self, *args, **kwargs):
+        self._acting = None
+        super().__init__(*args, **kwargs)
+        self.async_collection = True  # the update treats the batch as stale (reweighting, metrics)
+
+    def _make_collector(self):
+        learner = self.policy
+        self._acting = copy.deepcopy(learner)
+        self.policy = self._acting
+        try:
+            return super()._make_collector()
+        finally:
+            self.policy = learner
+
+    def iteration(self):
+        before = copy.deepcopy(self.policy.state_dict())  # the learner's weights before this update
+        metrics = super().iteration()
+        self._acting.load_state_dict(before)
+        return metrics
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=700_000, help="env steps to train")
+    p.add_argument("--probe-every", type=int, default=100_000, help="env steps between probes")
+    p.add_argument("--probe-seconds", type=float, default=10.0)
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--out", type=Path, required=True, help="CSV of the probes")
+    a = p.parse_args()
+    cfg = apply_overrides(preset(a.preset), [f"seed={a.seed}"] + a.overrides)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    task = cfg.stage_task(0)
+    trainer = LaggedTrainer(task, cfg.ppo, cfg.networks)
+    try:
+        train_and_probe(trainer, task, a.out, steps=a.steps, probe_every=a.probe_every,
+                        probe_seconds=a.probe_seconds, probe_envs=min(64, cfg.num_envs))
+    finally:
+        trainer.close()
+
+
+if __name__ == "__main__":
+    main()
