@@ -258,6 +258,15 @@ def test_a_critic_on_the_actors_map_features_is_updated_in_the_actors_thread(cri
         trainer.close()
 
 
+def test_asynchronous_collection_updates_in_one_thread():
+    """The collector process keeps the other core busy during the update: no critic thread."""
+    trainer, _ = _tiny_trainer("own", workers=1, async_collection=True)
+    try:
+        assert trainer._actor_loss is None
+    finally:
+        trainer.close()
+
+
 def test_trajectory_episodes_join_batches_by_trajectory_id():
     """The asynchronous collector's batches: an episode's return and length summed across batches
     by its trajectory id, whichever process a batch came from."""

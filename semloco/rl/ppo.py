@@ -69,7 +69,8 @@ class PPOConfig:
     critic_beside_actor: bool = True
     """On a CPU, run the critic's loss and backward pass in a second thread beside the actor's, with
     torch's op threads as set (same gradients; only for a critic with its own map encoder,
-    ``networks.critic_map_features="own"``). During a synchronous update the sim's core idles."""
+    ``networks.critic_map_features="own"``, and synchronous collection). During a synchronous
+    update the sim's core idles."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -289,7 +290,10 @@ class PPOTrainer:
         # A critic on the actor's map features reads them from the actor's pass (and, "shared", trains
         # the actor's CNN through them): it stays in the actor's thread.
         shared = {id(p) for p in self.policy.parameters()} & {id(p) for p in self.value.parameters()}
-        if ppo.critic_beside_actor and self.critic_net.own_encoder and not shared and self.device.type == "cpu":
+        # Asynchronous collection keeps the other core busy during the update: there the second
+        # thread made the update 1.17 s against 0.91 s (benchmarks/train_throughput.py --collectors 1).
+        if ppo.critic_beside_actor and self.critic_net.own_encoder and not shared and self.device.type == "cpu" \
+                and not async_collection:
             self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
