@@ -237,7 +237,11 @@ def test_the_critic_beside_the_actor_gives_the_sequential_update():
         seq.gae(data)
         flat = data.reshape(-1).select(*seq._loss_keys, strict=False)
         par.generator.set_state(seq.generator.get_state())
+        critic_passes = []
+        hook = par.critic_net.register_forward_hook(lambda *_: critic_passes.append(1))
         m_seq, m_par = seq._update(flat.clone()), par._update(flat.clone())
+        hook.remove()
+        assert len(critic_passes) == par.ppo.epochs * par.ppo.minibatches  # one per step, none in the actor's loss
         for a, b in zip(seq._params, par._params):
             assert torch.allclose(a, b, rtol=1e-6, atol=1e-7), (a - b).abs().max()
         assert seq.learning_rate == par.learning_rate

@@ -320,7 +320,8 @@ class PPOTrainer:
         # functional=False: the loss calls the modules with their own parameters instead of swapping
         # in a functional copy on every call.
         return SemLocoPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
-                              critic_coeff=ppo.critic_coeff if critic else None, loss_critic_type="l2",
+                              # 0, not None: TorchRL reads None as 1 when a critic network is given
+                              critic_coeff=ppo.critic_coeff if critic else 0.0, loss_critic_type="l2",
                               normalize_advantage=True,
                               clip_value=ppo.clip_value, estimator_coeff=ppo.estimator_coeff, functional=False)
 
