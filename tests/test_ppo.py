@@ -224,11 +224,22 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         assert math.isfinite(metrics[key]), key
 
 
-def test_the_critic_beside_the_actor_gives_the_sequential_update():
+@pytest.fixture
+def one_torch_thread():
+    """The cpu presets' setting, under which the critic gets a thread of its own."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_the_critic_beside_the_actor_gives_the_sequential_update(one_torch_thread):
     """``ppo.critic_beside_actor``: the critic's loss and backward pass in a second thread move the
-    parameters exactly as one backward pass of the summed loss does, and log the same losses."""
-    seq, _ = _tiny_trainer("own", ("ppo.critic_beside_actor=false",))
-    par, _ = _tiny_trainer("own")
+    parameters to the bit as one backward pass of the summed loss does, and log the same losses
+    (critic_coeff 0.5: the thread's critic loss must carry it)."""
+    over = ("ppo.critic_coeff=0.5",)
+    seq, _ = _tiny_trainer("own", over + ("ppo.critic_beside_actor=false",))
+    par, _ = _tiny_trainer("own", over)
     try:
         assert seq._actor_loss is None and par._actor_loss is not None
         par.policy.load_state_dict(seq.policy.state_dict())
@@ -243,26 +254,71 @@ def test_the_critic_beside_the_actor_gives_the_sequential_update():
         hook.remove()
         assert len(critic_passes) == par.ppo.epochs * par.ppo.minibatches  # one per step, none in the actor's loss
         for a, b in zip(seq._params, par._params):
-            assert torch.allclose(a, b, rtol=1e-6, atol=1e-7), (a - b).abs().max()
+            assert torch.equal(a, b), (a - b).abs().max()
         assert seq.learning_rate == par.learning_rate
         for key in ("loss_objective", "loss_critic", "loss_entropy", "approx_kl", "grad_norm"):
-            assert m_par[key] == pytest.approx(m_seq[key], rel=1e-5, abs=1e-8), key
+            assert m_par[key] == m_seq[key], key
     finally:
         seq.close()
         par.close()
 
 
+def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, monkeypatch):
+    """No gradient may land after the update has raised: the critic's step is awaited first."""
+    import time
+
+    trainer, _ = _tiny_trainer("own")
+    try:
+        data = next(trainer._iterator).copy()
+        trainer._advantage(data)
+        critic_step = trainer._critic_step
+
+        def slow_critic_step(batch):
+            time.sleep(0.3)  # still running when the actor's half fails
+            return critic_step(batch)
+
+        monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
+        monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
+        with pytest.raises(ZeroDivisionError):
+            trainer._update(data.reshape(-1))
+        assert all(p.grad is not None for p in trainer.critic_net.parameters())  # finished before the raise
+    finally:
+        trainer.close()
+
+
+@pytest.mark.parametrize("extra", [("networks.critic_map_features=actor",), ("networks.critic_map_features=shared",),
+                                   ("ppo.critic_coeff=0",), ("ppo.critic_beside_actor=false",)])
+def test_the_critic_stays_in_the_actors_thread_unless_it_has_a_core_and_an_encoder_of_its_own(extra, one_torch_thread):
+    """A critic on the actor's map features reads (and, shared, trains) the actor pass's features;
+    without a critic loss there is nothing to run beside."""
+    trainer, _ = _tiny_trainer("own", extra)
+    try:
+        assert trainer._actor_loss is None
+    finally:
+        trainer.close()
+
+
+def test_the_critic_stays_in_the_actors_thread_with_several_torch_threads():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        trainer, _ = _tiny_trainer("own")
+        assert trainer._actor_loss is None  # two teams of op threads would share the cores
+        trainer.close()
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("critic_maps", ["actor", "shared"])
-def test_a_critic_on_the_actors_map_features_is_updated_in_the_actors_thread(critic_maps):
+def test_a_critic_on_the_actors_map_features_trains(critic_maps, one_torch_thread):
     trainer, _ = _tiny_trainer(critic_maps)
     try:
-        assert trainer._actor_loss is None  # it reads (and, shared, trains) the actor pass's features
         assert math.isfinite(trainer.iteration()["loss_critic"])
     finally:
         trainer.close()
 
 
-def test_asynchronous_collection_updates_in_one_thread():
+def test_asynchronous_collection_updates_in_one_thread(one_torch_thread):
     """The collector process keeps the other core busy during the update: no critic thread."""
     trainer, _ = _tiny_trainer("own", workers=1, async_collection=True)
     try:

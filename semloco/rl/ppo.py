@@ -67,10 +67,10 @@ class PPOConfig:
     max_importance_weight: float = 2.0
     """Clip of π_prox / π_behav, the weight of each advantage under ``proximal``."""
     critic_beside_actor: bool = True
-    """On a CPU, run the critic's loss and backward pass in a second thread beside the actor's, with
-    torch's op threads as set (same gradients; only for a critic with its own map encoder,
-    ``networks.critic_map_features="own"``, and synchronous collection). During a synchronous
-    update the sim's core idles."""
+    """On a CPU with one torch intra-op thread (the cpu presets), run the critic's loss and backward
+    pass in a second thread beside the actor's; the gradients are the same to the bit. Only for a
+    critic with its own map encoder (``networks.critic_map_features="own"``), ``critic_coeff`` > 0
+    and synchronous collection: during a synchronous update the sim's core idles."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -287,13 +287,13 @@ class PPOTrainer:
         self.gae = make_advantage(self.value, ppo)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
         self._actor_loss, self._critic_thread = None, None
-        # A critic on the actor's map features reads them from the actor's pass (and, "shared", trains
-        # the actor's CNN through them): it stays in the actor's thread.
-        shared = {id(p) for p in self.policy.parameters()} & {id(p) for p in self.value.parameters()}
-        # Asynchronous collection keeps the other core busy during the update: there the second
-        # thread made the update 1.17 s against 0.91 s (benchmarks/train_throughput.py --collectors 1).
-        if ppo.critic_beside_actor and self.critic_net.own_encoder and not shared and self.device.type == "cpu" \
-                and not async_collection:
+        # Only where the second thread has a core to itself: a critic on the actor's map features
+        # reads them from the actor's pass (and, "shared", trains the actor's CNN through them);
+        # asynchronous collection keeps the other core busy during the update (there the thread made
+        # it 1.17 s against 0.91 s, benchmarks/train_throughput.py --collectors 1); and two teams of
+        # several intra-op threads would share the cores.
+        if (ppo.critic_beside_actor and self.critic_net.own_encoder and self.device.type == "cpu"
+                and not async_collection and torch.get_num_threads() == 1 and ppo.critic_coeff > 0):
             self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
@@ -451,13 +451,16 @@ class PPOTrainer:
                     batch = flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
                 if self._actor_loss is not None:
                     self.optimizer.zero_grad(set_to_none=True)
-                    critic = self._critic_pool().submit(self._critic_step, batch)
-                    with watch("loss"):  # the actor's part; the critic's runs beside it
-                        losses = self._actor_loss(batch)
-                        total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
-                    with watch("backward"):  # and the wait for the critic's thread
-                        total.backward()
-                        losses.set("loss_critic", critic.result())
+                    critic = self._critic_pool().submit(self._critic_step, batch.clone(False))
+                    try:
+                        with watch("loss"):  # the actor's part; the critic's runs beside it
+                            losses = self._actor_loss(batch)
+                            total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
+                        with watch("backward"):  # and the wait for the critic's thread
+                            total.backward()
+                    finally:
+                        loss_critic = critic.result()  # after an error here too: no gradient written later
+                    losses.set("loss_critic", loss_critic)
                 else:
                     with watch("loss"):
                         losses = self.loss(batch)
@@ -497,7 +500,7 @@ class PPOTrainer:
 
     def _critic_step(self, batch: TensorDictBase) -> torch.Tensor:
         """The critic's loss on ``batch`` (``critic_coeff`` × clipped value loss) and its backward pass."""
-        loss, _, _ = self.loss.loss_critic(batch.clone(False))  # writes state_value into the clone only
+        loss, _, _ = self.loss.loss_critic(batch)  # writes state_value into the caller's shallow clone
         loss = loss.mean()
         loss.backward()
         return loss.detach()
