@@ -146,6 +146,7 @@ def test_2_a_malformed_override_is_refused_before_training(monkeypatch, capsys, 
                        ("task.env.episode_length_s=inf", "task.env.episode_length_s"),
                        ("task.planner.source=lidar", "task.planner.source"),
                        ("ppo.learnin_rate=1", "learnin_rate"),
+                       ("ppo.critic_coeff=0", "critic_coeff"),
                        ("ppo=3", "ppo")]:
         _fails(train_mod.main, ["--set", bad, "--out", str(tmp_path)], capsys, field)
 

@@ -287,10 +287,9 @@ def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, mon
 
 
 @pytest.mark.parametrize("extra", [("networks.critic_map_features=actor",), ("networks.critic_map_features=shared",),
-                                   ("ppo.critic_coeff=0",), ("ppo.critic_beside_actor=false",)])
+                                   ("ppo.critic_beside_actor=false",)])
 def test_the_critic_stays_in_the_actors_thread_unless_it_has_a_core_and_an_encoder_of_its_own(extra, one_torch_thread):
-    """A critic on the actor's map features reads (and, shared, trains) the actor pass's features;
-    without a critic loss there is nothing to run beside."""
+    """A critic on the actor's map features reads (and, shared, trains) the actor pass's features."""
     trainer, _ = _tiny_trainer("own", extra)
     try:
         assert trainer._actor_loss is None

@@ -69,13 +69,15 @@ class PPOConfig:
     critic_beside_actor: bool = True
     """On a CPU with one torch intra-op thread (the cpu presets), run the critic's loss and backward
     pass in a second thread beside the actor's; the gradients are the same to the bit. Only for a
-    critic with its own map encoder (``networks.critic_map_features="own"``), ``critic_coeff`` > 0
-    and synchronous collection: during a synchronous update the sim's core idles."""
+    critic with its own map encoder (``networks.critic_map_features="own"``) and synchronous
+    collection: during a synchronous update the sim's core idles."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if not self.critic_coeff > 0:  # the loss's critic term would vanish (TorchRL drops it at 0)
+            raise ValueError(f"critic_coeff must be > 0 (the critic trains with the policy), got {self.critic_coeff}")
         if not self.max_importance_weight >= 1.0:
             raise ValueError(f"max_importance_weight must be >= 1, got {self.max_importance_weight}")
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
@@ -293,7 +295,7 @@ class PPOTrainer:
         # it 1.17 s against 0.91 s, benchmarks/train_throughput.py --collectors 1); and two teams of
         # several intra-op threads would share the cores.
         if (ppo.critic_beside_actor and self.critic_net.own_encoder and self.device.type == "cpu"
-                and not async_collection and torch.get_num_threads() == 1 and ppo.critic_coeff > 0):
+                and not async_collection and torch.get_num_threads() == 1):
             self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
