@@ -24,21 +24,36 @@ from semloco.rl.ppo import PPOTrainer, velocity_probe
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = arg_parser(__doc__, steps=1_200_000).parse_args()
+    cfg, task = configure(a)
+    trainer = PPOTrainer(task, cfg.ppo, cfg.networks, workers=cfg.workers, async_collection=cfg.async_collection)
+    run(trainer, task, cfg, a)
+
+
+def arg_parser(doc: str, *, steps: int) -> argparse.ArgumentParser:
+    """The options of a learning-speed run (preset, seed, budget, probes, overrides, output)."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=1_200_000, help="env steps to train")
+    p.add_argument("--steps", type=int, default=steps, help="env steps to train")
     p.add_argument("--probe-every", type=int, default=100_000, help="env steps between probes")
     p.add_argument("--probe-seconds", type=float, default=10.0)
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--out", type=Path, required=True, help="CSV of the probes")
-    a = p.parse_args()
+    return p
+
+
+def configure(a: argparse.Namespace):
+    """The run's config and stage-1 task; sets torch's threads and seed as ``semloco.rl.train`` does."""
     cfg = apply_overrides(preset(a.preset), [f"seed={a.seed}"] + a.overrides)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
-    task = cfg.stage_task(0)
-    trainer = PPOTrainer(task, cfg.ppo, cfg.networks, workers=cfg.workers, async_collection=cfg.async_collection)
+    return cfg, cfg.stage_task(0)
+
+
+def run(trainer: PPOTrainer, task, cfg, a: argparse.Namespace) -> None:
+    """:func:`train_and_probe` with the parsed options; closes the trainer."""
     try:
         train_and_probe(trainer, task, a.out, steps=a.steps, probe_every=a.probe_every,
                         probe_seconds=a.probe_seconds, probe_envs=min(64, cfg.num_envs))

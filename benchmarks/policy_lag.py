@@ -15,14 +15,9 @@ as the asynchronous trainer does (:meth:`PPOTrainer._reweight_to_proximal`).
 
 from __future__ import annotations
 
-import argparse
 import copy
-from pathlib import Path
 
-import torch
-
-from learning_speed import train_and_probe
-from semloco.rl.config import apply_overrides, preset
+from learning_speed import arg_parser, configure, run
 from semloco.rl.ppo import PPOTrainer
 
 
@@ -51,26 +46,12 @@ class LaggedTrainer(PPOTrainer):
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=700_000, help="env steps to train")
-    p.add_argument("--probe-every", type=int, default=100_000, help="env steps between probes")
-    p.add_argument("--probe-seconds", type=float, default=10.0)
-    p.add_argument("--set", dest="overrides", action="append", default=[])
-    p.add_argument("--out", type=Path, required=True, help="CSV of the probes")
-    a = p.parse_args()
-    cfg = apply_overrides(preset(a.preset), [f"seed={a.seed}"] + a.overrides)
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
-    task = cfg.stage_task(0)
-    trainer = LaggedTrainer(task, cfg.ppo, cfg.networks)
-    try:
-        train_and_probe(trainer, task, a.out, steps=a.steps, probe_every=a.probe_every,
-                        probe_seconds=a.probe_seconds, probe_envs=min(64, cfg.num_envs))
-    finally:
-        trainer.close()
+    a = arg_parser(__doc__, steps=700_000).parse_args()
+    cfg, task = configure(a)
+    if cfg.workers != 1 or cfg.async_collection:
+        raise SystemExit("policy_lag.py: the lag is made with the in-process collector; "
+                         "--set workers / async_collection do not apply")
+    run(LaggedTrainer(task, cfg.ppo, cfg.networks), task, cfg, a)
 
 
 if __name__ == "__main__":
