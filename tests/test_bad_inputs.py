@@ -218,6 +218,16 @@ def test_4_resume_refuses_flags_that_change_the_run(tmp_path, monkeypatch, capsy
     _fails(train_mod.main, resume + ["--set", "stages.0.max_minutes=soon"], capsys, "stages.0.max_minutes")
 
 
+def test_4_resume_may_switch_the_critic_thread_but_no_other_ppo_field():
+    from dataclasses import replace
+
+    from semloco.rl.config import preset, resume_conflicts
+
+    cfg = preset("cpu")
+    assert resume_conflicts(cfg, replace(cfg, ppo=replace(cfg.ppo, critic_beside_actor=False)), 0) == []
+    assert resume_conflicts(cfg, replace(cfg, ppo=replace(cfg.ppo, epochs=3)), 0) == ["ppo.epochs"]
+
+
 def test_4_resume_applies_compatible_flags_and_records_them(tmp_path, run1):
     run = tmp_path / "run"
     shutil.copytree(run1.parent, run)

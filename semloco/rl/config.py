@@ -440,7 +440,7 @@ def config_diff(a, b, prefix: str = "") -> list[str]:
 
 
 RESUMABLE_FIELDS = ("checkpoint_every", "checkpoint_minutes", "probe_seconds", "torch_threads", "nthread", "hours",
-                    "snapshot_every_steps")
+                    "snapshot_every_steps", "ppo.critic_beside_actor")
 """Fields a ``--resume`` may change: budgets, bookkeeping and threads, nothing the saved state depends on."""
 RESUMABLE_STAGE_FIELDS = ("max_env_steps", "max_minutes", "time_fraction", "stop_when_converged",
                           "converged_velocity_ratio", "converged_fall_rate")
