@@ -105,7 +105,6 @@ def main():
         mm = build_mocap_model(k)
         for i in range(k):
             mm.geom_size[mm.ngeom - k + i] = size[0, i]
-        spec_m = STATE_SPEC | mujoco.mjtState.mjSTATE_MOCAP_POS.value
         dm = mujoco.MjData(mm)
         mujoco.mj_resetDataKeyframe(mm, dm, 0)
         states = []

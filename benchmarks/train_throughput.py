@@ -12,7 +12,10 @@ Prints, measured in this run on the same machine:
 * the TorchRL collector with the real policy network (what training collects);
 * training: collect + PPO update (epochs × minibatches) of each batch;
 
-and the ratios of each to the bare env, so the cost of every layer shows.
+and the ratios of each to the bare env, so the cost of every layer shows. Last, the *work bound*:
+the process CPU seconds of a training iteration (all its threads, MuJoCo's included) spread over
+the machine's cores without a gap, i.e. the training rate that no schedule of this work (threads,
+processes, asynchronous collection) could beat on this machine.
 
 ``--profile`` runs the trainer as it was before issue 13 (:class:`LegacyTrainer`, kept here as the
 baseline) and the current one alternately, iteration by iteration, on envs of the same config, and
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 from dataclasses import replace
 
@@ -469,12 +473,14 @@ def main():
     env.close()
 
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
-    collect, update = [], []
+    collect, update, work = [], [], []
     for i in range(a.iterations + 1):
+        cpu = time.process_time()
         m = trainer.iteration()
         if i > 0:
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
+            work.append(time.process_time() - cpu)
     update_cpu = update_cpu_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
@@ -491,6 +497,11 @@ def main():
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
           f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
           f"torch thread(s), critic beside actor: {trainer._actor_loss is not None}; load average {_loadavg()}")
+    cores = os.cpu_count() or 1
+    r_bound = batch / (median(work) / cores)
+    print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "
+          f"cores = {r_bound:.0f} steps/s, {r_bound / r_ref:.2f} × bare env, if every part overlapped "
+          f"perfectly (the most any schedule of this work could train)")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:

@@ -1,0 +1,195 @@
+"""Can the core that idles during synchronous collection do useful work? Two probes, and a third on
+the update's map CNN.
+
+    python benchmarks/idle_core.py            # N = 256, cpu preset, 1 torch thread
+
+During a synchronous iteration MuJoCo's rollout uses both cores, but the transforms, the env's own
+step and the policy run on one, with the other idle. Measured here, each against its baseline in
+the same run:
+
+1. *Two env halves in two threads*: two task envs of N/2 stepped side by side, one in a second
+   Python thread (MuJoCo on one thread each, then on two), against one env of N with MuJoCo on two
+   threads. MuJoCo's rollout and torch's kernels release the GIL; the transforms' Python does not.
+2. *The critic's values during collection*: the collector's policy call also submits the critic's
+   pass over that step's states to a second thread, so GAE would need none of its own. Prints the
+   collection time with and without it (alternating batches), the GAE time it would save, and
+   checks that the values are those GAE computes (``torch.equal``).
+3. *The map CNN as unfold + matmul* (im2col), forward and forward + backward of one minibatch of
+   1 536, against the encoder's strided convolutions (``MapEncoder``), thread CPU time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import torch
+import torch.nn.functional as F
+
+from _common import machine, stepping_action
+from semloco.rl.config import apply_overrides, preset
+from semloco.rl.networks import MapEncoder
+from semloco.rl.ppo import PPOTrainer
+from semloco.rl.task import make_env
+
+
+def _steps(env, td, n: int, steps: int, start: int = 0):
+    for i in range(start, start + steps):
+        td["action"] = stepping_action(i, n)
+        td = env.step_mdp(env.step(td))
+    return td
+
+
+def env_halves(task, steps: int) -> None:
+    n = task.env.num_envs
+
+    def make(num, nthread, offset=0):
+        return make_env(replace(task, seed=task.seed + offset,
+                                env=replace(task.env, num_envs=num, nthread=nthread, seed=task.env.seed + offset)))
+
+    env = make(n, 2)
+    td = _steps(env, env.reset(), n, 10)
+    t = time.perf_counter()
+    _steps(env, td, n, steps, 10)
+    one = (time.perf_counter() - t) / steps
+    env.close()
+    print(f"\n1. env halves in two threads (ms per step of all {n} envs, wall clock)")
+    print(f"{'one env of ' + str(n) + ', MuJoCo on 2 threads':<48} {1e3 * one:>7.2f}   1.00×")
+    half = n // 2
+    for nthread in (1, 2):
+        envs = [make(half, nthread, offset) for offset in (0, 1000)]
+        tds = [_steps(e, e.reset(), half, 10) for e in envs]
+        pool = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,))
+
+        def step_second(i):
+            tds[1] = _steps(envs[1], tds[1], half, 1, i)
+
+        t = time.perf_counter()
+        for i in range(10, 10 + steps):
+            other = pool.submit(step_second, i)
+            tds[0] = _steps(envs[0], tds[0], half, 1, i)
+            other.result()
+        two = (time.perf_counter() - t) / steps
+        pool.shutdown()
+        for e in envs:
+            e.close()
+        label = f"two envs of {half} in two threads, MuJoCo on {nthread}"
+        print(f"{label:<48} {1e3 * two:>7.2f}   {one / two:.2f}× the speed")
+
+
+def values_during_collection(task, cfg, batches: int) -> None:
+    trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
+    adv = trainer.gae
+    keys = list(adv.value_module.in_keys) + list(getattr(adv.value_module, "optional_keys", []))
+    pool = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,))
+    policy = trainer.collector._wrapped_policy
+    pending, active = [], {"on": False}
+
+    def policy_and_values(td):
+        if active["on"]:
+            pending.append(pool.submit(adv._values, td.select(*keys, strict=False).clone()))
+        return policy(td)
+
+    trainer.collector._wrapped_policy = policy_and_values
+    for _ in range(2):
+        trainer.iteration()
+    rows = {False: [], True: []}
+    equal = True
+    for b in range(2 * batches):
+        on = b % 2 == 1
+        active["on"] = on
+        pending.clear()
+        t = time.perf_counter()
+        data = next(trainer._iterator)
+        collect = time.perf_counter() - t
+        t = time.perf_counter()
+        values = torch.stack([f.result() for f in pending], 1) if on else None
+        wait = time.perf_counter() - t
+        d = data.copy()
+        t = time.perf_counter()
+        trainer._advantage(d)
+        gae = time.perf_counter() - t
+        if on:
+            equal &= torch.equal(values, d["state_value"])
+        rows[on].append((collect + wait, gae))
+    trainer.close()
+    pool.shutdown()
+    base = statistics.median(r[0] for r in rows[False])
+    with_values = statistics.median(r[0] for r in rows[True])
+    gae = statistics.median(r[1] for r in rows[False])
+    print(f"\n2. critic values during collection (s per batch of {task.env.num_envs * cfg.ppo.steps_per_env} "
+          f"steps, wall clock, median of {batches} each, alternating)")
+    print(f"{'collection':<48} {base:>7.3f}")
+    print(f"{'collection with the values beside it':<48} {with_values:>7.3f}   +{with_values - base:.3f}")
+    print(f"{'GAE it would save (two threads)':<48} {gae:>7.3f}")
+    print(f"values equal to GAE's: {equal}")
+
+
+def _unfold_conv(x, weight, bias):
+    n, c, h, w = x.shape
+    o = weight.shape[0]
+    cols = F.unfold(x, 3, padding=1, stride=2)  # [n, 9c, L]
+    return (weight.view(o, -1) @ cols + bias.view(1, o, 1)).view(n, o, (h + 1) // 2, (w + 1) // 2)
+
+
+def _thread_ms(fn, reps: int = 20) -> float:
+    for _ in range(3):
+        fn()
+    runs = []
+    for _ in range(5):
+        t = time.thread_time()
+        for _ in range(reps):
+            fn()
+        runs.append((time.thread_time() - t) / reps * 1e3)
+    return statistics.median(runs)
+
+
+def unfold_cnn() -> None:
+    print("\n3. map CNN on a minibatch of 1536 maps of 2 × 30 × 24 (thread CPU ms)")
+    print(f"{'channels':<12} {'encoder fwd':>12} {'encoder f+b':>12} {'unfold fwd':>12} {'unfold f+b':>12}")
+    maps = torch.randn(1536, 2, 30, 24)
+    for channels, features in (((4, 8), 16), ((8, 16), 64)):
+        enc = MapEncoder(channels, features)
+        convs = [m for m in enc.modules() if isinstance(m, torch.nn.Conv2d)]
+        linear = next(m for m in enc.modules() if isinstance(m, torch.nn.Linear))
+
+        def unfolded(x):
+            for conv in convs:
+                x = F.elu(_unfold_conv(x, conv.weight, conv.bias))
+            return F.elu(linear(x.flatten(1)))
+
+        def fb(f):
+            def run():
+                enc.zero_grad(set_to_none=True)
+                f(maps).sum().backward()
+            return run
+
+        if not torch.allclose(enc(maps), unfolded(maps), atol=1e-5):
+            raise SystemExit("the unfold encoder does not compute the encoder's function")
+        print(f"{str(channels):<12} {_thread_ms(lambda: enc(maps)):>12.2f} {_thread_ms(fb(enc)):>12.2f} "
+              f"{_thread_ms(lambda: unfolded(maps)):>12.2f} {_thread_ms(fb(unfolded)):>12.2f}")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--steps", type=int, default=40, help="env steps per timing (probe 1)")
+    p.add_argument("--batches", type=int, default=4, help="batches per mode (probe 2)")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    a = p.parse_args()
+    if a.steps < 1 or a.batches < 1:
+        raise SystemExit("--steps and --batches must be >= 1")
+    torch.set_num_threads(1)
+    cfg = apply_overrides(preset(a.preset), a.overrides)
+    task = cfg.stage_task(0)
+    print(f"machine: {machine()}; preset {a.preset}, N = {task.env.num_envs}")
+    env_halves(task, a.steps)
+    values_during_collection(task, cfg, a.batches)
+    unfold_cnn()
+
+
+if __name__ == "__main__":
+    main()
