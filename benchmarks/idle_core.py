@@ -7,6 +7,9 @@ During a synchronous iteration MuJoCo's rollout uses both cores, but the transfo
 step and the policy run on one, with the other idle. Measured here, each against its baseline in
 the same run:
 
+0. *CPU time counts work*: the bare env's process CPU time and wall clock per step with MuJoCo on
+   one thread and on two. If the pool's threads spun while waiting, two would cost far more CPU
+   than one (``benchmarks/train_throughput.py``'s work bound relies on this).
 1. *Two env halves in two threads*: two task envs of N/2 stepped side by side, one in a second
    Python thread (MuJoCo on one thread each, then on two), against one env of N with MuJoCo on two
    threads. MuJoCo's rollout and torch's kernels release the GIL; the transforms' Python does not.
@@ -30,6 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from _common import machine, stepping_action
+from semloco.envs import Go2Env
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import MapEncoder
 from semloco.rl.ppo import PPOTrainer
@@ -41,6 +45,25 @@ def _steps(env, td, n: int, steps: int, start: int = 0):
         td["action"] = stepping_action(i, n)
         td = env.step_mdp(env.step(td))
     return td
+
+
+def bare_cpu(task, steps: int) -> None:
+    n = task.env.num_envs
+    print(f"\n0. bare env, ms per step of {n} envs")
+    print(f"{'MuJoCo threads':<48} {'CPU':>7} {'wall':>7}")
+    for nthread in (1, 2):
+        env = Go2Env(replace(task.env, nthread=nthread))
+        td = env.reset()
+        for i in range(10):
+            td["action"] = stepping_action(i, n)
+            td = env.step_mdp(env.step(td))
+        cpu, wall = time.process_time(), time.perf_counter()
+        for i in range(10, 10 + steps):
+            td["action"] = stepping_action(i, n)
+            td = env.step_mdp(env.step(td))
+        cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+        env.close()
+        print(f"{nthread:<48} {1e3 * cpu / steps:>7.2f} {1e3 * wall / steps:>7.2f}")
 
 
 def env_halves(task, steps: int) -> None:
@@ -123,7 +146,7 @@ def values_during_collection(task, cfg, batches: int) -> None:
     print(f"\n2. critic values during collection (s per batch of {task.env.num_envs * cfg.ppo.steps_per_env} "
           f"steps, wall clock, median of {batches} each, alternating)")
     print(f"{'collection':<48} {base:>7.3f}")
-    print(f"{'collection with the values beside it':<48} {with_values:>7.3f}   +{with_values - base:.3f}")
+    print(f"{'collection with the values beside it':<48} {with_values:>7.3f}   {with_values - base:+.3f}")
     print(f"{'GAE it would save (two threads)':<48} {gae:>7.3f}")
     print(f"values equal to GAE's: {equal}")
 
@@ -176,19 +199,23 @@ def unfold_cnn() -> None:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
-    p.add_argument("--steps", type=int, default=40, help="env steps per timing (probe 1)")
-    p.add_argument("--batches", type=int, default=4, help="batches per mode (probe 2)")
+    p.add_argument("--steps", type=int, default=40, help="env steps per timing (probes 0 and 1)")
+    p.add_argument("--batches", type=int, default=10, help="batches per mode (probe 2)")
+    p.add_argument("--probes", default="0123", help="which probes to run, e.g. 2 or 013")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.steps < 1 or a.batches < 1:
         raise SystemExit("--steps and --batches must be >= 1")
+    if not a.probes or set(a.probes) - set("0123"):
+        raise SystemExit(f"--probes: digits 0-3, got {a.probes!r}")
     torch.set_num_threads(1)
     cfg = apply_overrides(preset(a.preset), a.overrides)
     task = cfg.stage_task(0)
     print(f"machine: {machine()}; preset {a.preset}, N = {task.env.num_envs}")
-    env_halves(task, a.steps)
-    values_during_collection(task, cfg, a.batches)
-    unfold_cnn()
+    probes = {"0": lambda: bare_cpu(task, a.steps), "1": lambda: env_halves(task, a.steps),
+              "2": lambda: values_during_collection(task, cfg, a.batches), "3": unfold_cnn}
+    for key in sorted(set(a.probes)):
+        probes[key]()
 
 
 if __name__ == "__main__":
