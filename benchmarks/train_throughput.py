@@ -14,8 +14,9 @@ Prints, measured in this run on the same machine:
 
 and the ratios of each to the bare env, so the cost of every layer shows. Last, the *work bound*:
 the process CPU seconds of a training iteration (all its threads, MuJoCo's included) spread over
-the machine's cores without a gap, i.e. the training rate that no schedule of this work (threads,
-processes, asynchronous collection) could beat on this machine.
+the machine's cores without a gap: an estimate of the training rate that no schedule of this work
+(threads, processes, asynchronous collection) could beat on this machine. Another schedule does a
+little more or less work, and the machine's speed moves within a run, so it is not a strict bound.
 
 ``--profile`` runs the trainer as it was before issue 13 (:class:`LegacyTrainer`, kept here as the
 baseline) and the current one alternately, iteration by iteration, on envs of the same config, and
@@ -501,7 +502,7 @@ def main():
     r_bound = batch / (median(work) / cores)
     print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "
           f"cores = {r_bound:.0f} steps/s, {r_bound / r_ref:.2f} × bare env, if every part overlapped "
-          f"perfectly (the most any schedule of this work could train)")
+          f"perfectly (an estimate of the most any schedule of this work could train)")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:
