@@ -31,8 +31,9 @@ from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
-
 from _common import machine, stepping_action
+from train_throughput import _time
+
 from semloco.envs import Go2Env
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import MapEncoder
@@ -158,16 +159,8 @@ def _unfold_conv(x, weight, bias):
     return (weight.view(o, -1) @ cols + bias.view(1, o, 1)).view(n, o, (h + 1) // 2, (w + 1) // 2)
 
 
-def _thread_ms(fn, reps: int = 20) -> float:
-    for _ in range(3):
-        fn()
-    runs = []
-    for _ in range(5):
-        t = time.thread_time()
-        for _ in range(reps):
-            fn()
-        runs.append((time.thread_time() - t) / reps * 1e3)
-    return statistics.median(runs)
+def _ms(fn) -> float:
+    return 1e3 * _time(fn, 20)  # thread CPU ms per call, median of 20 after a warm-up call
 
 
 def unfold_cnn() -> None:
@@ -192,8 +185,8 @@ def unfold_cnn() -> None:
 
         if not torch.allclose(enc(maps), unfolded(maps), atol=1e-5):
             raise SystemExit("the unfold encoder does not compute the encoder's function")
-        print(f"{str(channels):<12} {_thread_ms(lambda: enc(maps)):>12.2f} {_thread_ms(fb(enc)):>12.2f} "
-              f"{_thread_ms(lambda: unfolded(maps)):>12.2f} {_thread_ms(fb(unfolded)):>12.2f}")
+        print(f"{str(channels):<12} {_ms(lambda: enc(maps)):>12.2f} {_ms(fb(enc)):>12.2f} "
+              f"{_ms(lambda: unfolded(maps)):>12.2f} {_ms(fb(unfolded)):>12.2f}")
 
 
 def main():
