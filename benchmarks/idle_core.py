@@ -1,5 +1,5 @@
-"""Can the core that idles during synchronous collection do useful work? Two probes, and a third on
-the update's map CNN.
+"""Can the core that idles during synchronous collection do useful work? Three probes, one on the
+update's map CNN, and one that checks that CPU time counts work.
 
     python benchmarks/idle_core.py            # N = 256, cpu preset, 1 torch thread
 
@@ -19,11 +19,19 @@ the same run:
    checks that the values are those GAE computes (``torch.equal``).
 3. *The map CNN as unfold + matmul* (im2col), forward and forward + backward of one minibatch of
    1 536, against the encoder's strided convolutions (``MapEncoder``), thread CPU time.
+4. *The update rearranged without lag*: the collector needs only the actor, so the critic's update
+   of one batch could run beside the collection of the next, leaving the actor's update alone
+   between two collections, perhaps split into two threads of half a minibatch each. Times, on
+   the same real minibatches (epochs × minibatches of them) and alternating: collection alone and
+   with the critic's update beside it; the trainer's update as it is (critic beside actor), the
+   actor's alone and the actor's split in two. It prints the iteration each arrangement would
+   give; the trainer does not run the rearranged one (its grad clip and Adam step are joint).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +44,7 @@ from train_throughput import _time
 
 from semloco.envs import Go2Env
 from semloco.rl.config import apply_overrides, preset
-from semloco.rl.networks import MapEncoder
+from semloco.rl.networks import MapEncoder, NetworkConfig
 from semloco.rl.ppo import PPOTrainer
 from semloco.rl.task import make_env
 
@@ -189,24 +197,134 @@ def unfold_cnn() -> None:
               f"{_ms(lambda: unfolded(maps)):>12.2f} {_ms(fb(unfolded)):>12.2f}")
 
 
+def _loss_batch(trainer: PPOTrainer):
+    """One real batch with its advantages, flat and with the loss's keys (what ``_update`` receives)."""
+    data = next(trainer._iterator).copy()
+    data["next", "reward"] = data["next", "reward"] * trainer.ppo.reward_scale
+    trainer._advantage(data)
+    return data.reshape(-1).select(*trainer._loss_keys, strict=False)
+
+
+def lag_free_update(task, cfg, batches: int) -> None:
+    trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
+    if trainer._actor_loss is None:
+        raise SystemExit("probe 4 needs the critic beside the actor (a critic with its own map encoder, 1 thread)")
+    for _ in range(2):
+        trainer.iteration()
+    flat = _loss_batch(trainer)
+    mb = flat.shape[0] // cfg.ppo.minibatches
+    order = [torch.randperm(flat.shape[0], generator=torch.Generator().manual_seed(e)) for e in range(cfg.ppo.epochs)]
+
+    def minibatches():  # as the trainer's update copies them: index_select of whole rows
+        for perm in order:
+            for k in range(cfg.ppo.minibatches):
+                idx = perm[k * mb:(k + 1) * mb]
+                yield flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
+
+    second_loss = trainer._make_loss(critic=False)  # the actor's loss keeps v̂ between calls: one per thread
+    actor_params = [p for p in trainer.policy.parameters() if p.requires_grad]
+    critic_params = list(trainer.value.parameters())
+    # Learning rates of 0: the timings must not move the networks the next batches are collected with.
+    actor_opt = torch.optim.Adam(actor_params, lr=0.0, fused=True)
+    critic_opt = torch.optim.Adam(critic_params, lr=0.0, fused=True)
+    pool = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,))
+
+    def actor_loss(batch, loss):
+        out = loss(batch)
+        return out["loss_objective"] + out["loss_entropy"] + out["loss_estimator"]
+
+    def critic_update():
+        for batch in minibatches():
+            critic_opt.zero_grad(set_to_none=True)
+            trainer._critic_step(batch.clone(False))
+            critic_opt.step()
+
+    def actor_update():
+        for batch in minibatches():
+            actor_opt.zero_grad(set_to_none=True)
+            actor_loss(batch, trainer._actor_loss).backward()
+            actor_opt.step()
+
+    def half_gradients(batch, loss):
+        return torch.autograd.grad(actor_loss(batch, loss), actor_params, allow_unused=True)
+
+    def actor_update_split():
+        # Each half's loss is its own mean (the advantage standardised per half: a timing, not the
+        # trainer's loss); the gradient is the mean of the two halves'.
+        for batch in minibatches():
+            half = batch.shape[0] // 2
+            first = pool.submit(half_gradients, batch[:half], second_loss)
+            rest = half_gradients(batch[half:], trainer._actor_loss)
+            for p, a, b in zip(actor_params, first.result(), rest):
+                p.grad = None if a is None else 0.5 * (a + b)
+            actor_opt.step()
+
+    def trainer_update():  # the trainer's own path; the networks and the optimiser are put back after it
+        nets = [(m, {k: v.clone() for k, v in m.state_dict().items()}) for m in (trainer.policy, trainer.value)]
+        optimizer = copy.deepcopy(trainer.optimizer.state_dict())
+        learning_rate, generator = trainer.learning_rate, trainer.generator.get_state()
+        try:
+            trainer._update(flat)
+        finally:
+            for module, state in nets:
+                module.load_state_dict(state)
+            trainer.optimizer.load_state_dict(optimizer)
+            trainer.learning_rate = learning_rate
+            trainer.generator.set_state(generator)
+
+    def collect_with_critic():
+        critic = pool.submit(critic_update)
+        next(trainer._iterator)
+        critic.result()
+
+    parts = {"collection": lambda: next(trainer._iterator), "collection + the critic's update beside it": collect_with_critic,
+             "update as the trainer runs it (critic beside actor)": trainer_update,
+             "the actor's update alone, one thread": actor_update, "the actor's update in two threads": actor_update_split}
+    wall = {k: [] for k in parts}
+    for _ in range(batches):
+        for name, fn in parts.items():
+            t = time.perf_counter()
+            fn()
+            wall[name].append(time.perf_counter() - t)
+    trainer.close()
+    pool.shutdown()
+    med = {k: statistics.median(v) for k, v in wall.items()}
+    steps = task.env.num_envs * cfg.ppo.steps_per_env
+    print(f"\n4. the update rearranged without lag (s per batch of {steps} steps, wall clock, median of {batches}, "
+          f"alternating; {cfg.ppo.epochs} × {cfg.ppo.minibatches} minibatches)")
+    for name, v in med.items():
+        print(f"{name:<56} {v:>7.3f}")
+    now = med["collection"] + med["update as the trainer runs it (critic beside actor)"]
+    for label, actor in (("one thread", "the actor's update alone, one thread"),
+                         ("two threads", "the actor's update in two threads")):
+        later = med["collection + the critic's update beside it"] + med[actor]
+        print(f"{'iteration rearranged, actor in ' + label:<56} {later:>7.3f}   {now / later:.2f}× "
+              f"the trainer's {now:.3f} (collection + update)")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--steps", type=int, default=40, help="env steps per timing (probes 0 and 1)")
-    p.add_argument("--batches", type=int, default=10, help="batches per mode (probe 2)")
-    p.add_argument("--probes", default="0123", help="which probes to run, e.g. 2 or 013")
+    p.add_argument("--batches", type=int, default=10, help="batches per mode (probes 2 and 4)")
+    p.add_argument("--probes", default="01234", help="which probes to run, e.g. 2 or 013")
+    p.add_argument("--networks", choices=("preset", "paper"), default="preset",
+                   help="the preset's network sizes or the paper's (as benchmarks/train_throughput.py)")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.steps < 1 or a.batches < 1:
         raise SystemExit("--steps and --batches must be >= 1")
-    if not a.probes or set(a.probes) - set("0123"):
-        raise SystemExit(f"--probes: digits 0-3, got {a.probes!r}")
+    if not a.probes or set(a.probes) - set("01234"):
+        raise SystemExit(f"--probes: digits 0-4, got {a.probes!r}")
     torch.set_num_threads(1)
     cfg = apply_overrides(preset(a.preset), a.overrides)
+    if a.networks == "paper":
+        cfg = replace(cfg, networks=NetworkConfig())
     task = cfg.stage_task(0)
-    print(f"machine: {machine()}; preset {a.preset}, N = {task.env.num_envs}")
+    print(f"machine: {machine()}; preset {a.preset}, N = {task.env.num_envs}, networks {a.networks}")
     probes = {"0": lambda: bare_cpu(task, a.steps), "1": lambda: env_halves(task, a.steps),
-              "2": lambda: values_during_collection(task, cfg, a.batches), "3": unfold_cnn}
+              "2": lambda: values_during_collection(task, cfg, a.batches), "3": unfold_cnn,
+              "4": lambda: lag_free_update(task, cfg, a.batches)}
     for key in sorted(set(a.probes)):
         probes[key]()
 
