@@ -1,5 +1,5 @@
-"""Can the core that idles during synchronous collection do useful work? Three probes, one on the
-update's map CNN, and one that checks that CPU time counts work.
+"""Can the core that idles during synchronous collection do useful work? Five probes: one checks
+that CPU time counts work, three put work beside the collection, one times the map CNN as im2col.
 
     python benchmarks/idle_core.py            # N = 256, cpu preset, 1 torch thread
 
@@ -24,8 +24,10 @@ the same run:
    between two collections, perhaps split into two threads of half a minibatch each. Times, on
    the same real minibatches (epochs × minibatches of them) and alternating: collection alone and
    with the critic's update beside it; the trainer's update as it is (critic beside actor), the
-   actor's alone and the actor's split in two. It prints the iteration each arrangement would
-   give; the trainer does not run the rearranged one (its grad clip and Adam step are joint).
+   actor's alone and the actor's split in two (each with the trainer's grad clip and Adam step).
+   It prints collection + update for each arrangement (GAE, the normalisers and the bookkeeping,
+   the same in all, are left out); the trainer does not run the rearranged one (its grad clip and
+   Adam step are joint over actor and critic).
 """
 
 from __future__ import annotations
@@ -199,7 +201,7 @@ def unfold_cnn() -> None:
 
 def _loss_batch(trainer: PPOTrainer):
     """One real batch with its advantages, flat and with the loss's keys (what ``_update`` receives)."""
-    data = next(trainer._iterator).copy()
+    data = next(trainer._iterator).clone()  # the collector's own buffer: the next batch overwrites it
     data["next", "reward"] = data["next", "reward"] * trainer.ppo.reward_scale
     trainer._advantage(data)
     return data.reshape(-1).select(*trainer._loss_keys, strict=False)
@@ -233,17 +235,21 @@ def lag_free_update(task, cfg, batches: int) -> None:
         out = loss(batch)
         return out["loss_objective"] + out["loss_entropy"] + out["loss_estimator"]
 
+    def step(optimizer, params):  # as the trainer's: clip by the norm, then Adam
+        torch.nn.utils.clip_grad_norm_(params, cfg.ppo.max_grad_norm, foreach=True)
+        optimizer.step()
+
     def critic_update():
         for batch in minibatches():
             critic_opt.zero_grad(set_to_none=True)
             trainer._critic_step(batch.clone(False))
-            critic_opt.step()
+            step(critic_opt, critic_params)
 
     def actor_update():
         for batch in minibatches():
             actor_opt.zero_grad(set_to_none=True)
             actor_loss(batch, trainer._actor_loss).backward()
-            actor_opt.step()
+            step(actor_opt, actor_params)
 
     def half_gradients(batch, loss):
         return torch.autograd.grad(actor_loss(batch, loss), actor_params, allow_unused=True)
@@ -257,14 +263,20 @@ def lag_free_update(task, cfg, batches: int) -> None:
             rest = half_gradients(batch[half:], trainer._actor_loss)
             for p, a, b in zip(actor_params, first.result(), rest):
                 p.grad = None if a is None else 0.5 * (a + b)
-            actor_opt.step()
+            step(actor_opt, actor_params)
 
-    def trainer_update():  # the trainer's own path; the networks and the optimiser are put back after it
+    def timed(fn):
+        t = time.perf_counter()
+        fn()
+        return time.perf_counter() - t
+
+    def trainer_update() -> float:
+        """The trainer's own update, timed; the networks and the optimiser are put back after it."""
         nets = [(m, {k: v.clone() for k, v in m.state_dict().items()}) for m in (trainer.policy, trainer.value)]
         optimizer = copy.deepcopy(trainer.optimizer.state_dict())
         learning_rate, generator = trainer.learning_rate, trainer.generator.get_state()
         try:
-            trainer._update(flat)
+            return timed(lambda: trainer._update(flat))
         finally:
             for module, state in nets:
                 module.load_state_dict(state)
@@ -277,15 +289,15 @@ def lag_free_update(task, cfg, batches: int) -> None:
         next(trainer._iterator)
         critic.result()
 
-    parts = {"collection": lambda: next(trainer._iterator), "collection + the critic's update beside it": collect_with_critic,
+    parts = {"collection": lambda: timed(lambda: next(trainer._iterator)),
+             "collection + the critic's update beside it": lambda: timed(collect_with_critic),
              "update as the trainer runs it (critic beside actor)": trainer_update,
-             "the actor's update alone, one thread": actor_update, "the actor's update in two threads": actor_update_split}
+             "the actor's update alone, one thread": lambda: timed(actor_update),
+             "the actor's update in two threads": lambda: timed(actor_update_split)}
     wall = {k: [] for k in parts}
     for _ in range(batches):
         for name, fn in parts.items():
-            t = time.perf_counter()
-            fn()
-            wall[name].append(time.perf_counter() - t)
+            wall[name].append(fn())
     trainer.close()
     pool.shutdown()
     med = {k: statistics.median(v) for k, v in wall.items()}
@@ -298,8 +310,8 @@ def lag_free_update(task, cfg, batches: int) -> None:
     for label, actor in (("one thread", "the actor's update alone, one thread"),
                          ("two threads", "the actor's update in two threads")):
         later = med["collection + the critic's update beside it"] + med[actor]
-        print(f"{'iteration rearranged, actor in ' + label:<56} {later:>7.3f}   {now / later:.2f}× "
-              f"the trainer's {now:.3f} (collection + update)")
+        print(f"{'collection + update rearranged, actor in ' + label:<56} {later:>7.3f}   {now / later:.2f}× "
+              f"the trainer's {now:.3f}")
 
 
 def main():
