@@ -45,6 +45,7 @@ from _common import machine, stepping_action
 from train_throughput import _time
 
 from semloco.envs import Go2Env
+from semloco.geometry import MAP_SHAPE
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import MapEncoder, NetworkConfig
 from semloco.rl.ppo import PPOTrainer
@@ -64,14 +65,9 @@ def bare_cpu(task, steps: int) -> None:
     print(f"{'MuJoCo threads':<48} {'CPU':>7} {'wall':>7}")
     for nthread in (1, 2):
         env = Go2Env(replace(task.env, nthread=nthread))
-        td = env.reset()
-        for i in range(10):
-            td["action"] = stepping_action(i, n)
-            td = env.step_mdp(env.step(td))
+        td = _steps(env, env.reset(), n, 10)
         cpu, wall = time.process_time(), time.perf_counter()
-        for i in range(10, 10 + steps):
-            td["action"] = stepping_action(i, n)
-            td = env.step_mdp(env.step(td))
+        _steps(env, td, n, steps, 10)
         cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
         env.close()
         print(f"{nthread:<48} {1e3 * cpu / steps:>7.2f} {1e3 * wall / steps:>7.2f}")
@@ -174,9 +170,9 @@ def _ms(fn) -> float:
 
 
 def unfold_cnn() -> None:
-    print("\n3. map CNN on a minibatch of 1536 maps of 2 × 30 × 24 (thread CPU ms)")
+    print(f"\n3. map CNN on a minibatch of 1536 maps of 2 × {MAP_SHAPE[0]} × {MAP_SHAPE[1]} (thread CPU ms)")
     print(f"{'channels':<12} {'encoder fwd':>12} {'encoder f+b':>12} {'unfold fwd':>12} {'unfold f+b':>12}")
-    maps = torch.randn(1536, 2, 30, 24)
+    maps = torch.randn(1536, 2, *MAP_SHAPE)
     for channels, features in (((4, 8), 16), ((8, 16), 64)):
         enc = MapEncoder(channels, features)
         convs = [m for m in enc.modules() if isinstance(m, torch.nn.Conv2d)]

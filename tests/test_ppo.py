@@ -326,6 +326,22 @@ def test_asynchronous_collection_updates_in_one_thread(one_torch_thread):
         trainer.close()
 
 
+@pytest.mark.parametrize("every_minibatch", [False, True])
+def test_asynchronous_weights_reach_the_collector_once_per_update_or_every_minibatch(every_minibatch,
+                                                                                     one_torch_thread):
+    trainer, cfg = _tiny_trainer("own", (f"ppo.weights_every_minibatch={every_minibatch}",),
+                                 workers=1, async_collection=True)
+    try:
+        pushes = []
+        push = trainer.collector.update_policy_weights_
+        trainer.collector.update_policy_weights_ = lambda *a, **k: pushes.append(1) or push(*a, **k)
+        trainer.iteration()
+        steps = cfg.ppo.epochs * cfg.ppo.minibatches
+        assert len(pushes) == (steps + 1 if every_minibatch else 1)  # + the push at the iteration's end
+    finally:
+        trainer.close()
+
+
 def test_trajectory_episodes_join_batches_by_trajectory_id():
     """The asynchronous collector's batches: an episode's return and length summed across batches
     by its trajectory id, whichever process a batch came from."""

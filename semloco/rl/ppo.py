@@ -66,6 +66,11 @@ class PPOConfig:
     ``False``: against the policy that acted, as plain PPO does. No effect on synchronous batches."""
     max_importance_weight: float = 2.0
     """Clip of π_prox / π_behav, the weight of each advantage under ``proximal``."""
+    weights_every_minibatch: bool = False
+    """Asynchronous collection: hand the learner's weights to the collector processes after every
+    minibatch step, not only once per update. Measured on stage 1 of the cpu preset (five seeds,
+    docs/throughput.md, "Fifth pass"): two walked within 0.6 M env steps against three without it,
+    and the staleness KL did not drop, so it is off by default."""
     critic_beside_actor: bool = True
     """On a CPU with one torch intra-op thread (the cpu presets), run the critic's loss and backward
     pass in a second thread beside the actor's; the gradients are the same to the bit. Only for a
@@ -477,6 +482,9 @@ class PPOTrainer:
                     grad_norm = torch.nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm, foreach=True)
                     self.optimizer.step()
                     self._adapt_lr(kl)
+                if self.env is None and self.async_collection and ppo.weights_every_minibatch:
+                    with watch("weight_sync"):
+                        self.collector.update_policy_weights_()
                 stats.append(torch.stack([losses[key].detach().reshape(()) for key in self._LOGGED] + [grad_norm]))
         mean = torch.stack(stats).mean(0).tolist()
         out = dict(zip(self._LOGGED + ("grad_norm",), mean))
