@@ -172,6 +172,19 @@ def test_run_eta_counts_every_later_stage():
     assert run_eta_s(cfg, [0, 1], 0, 10.0, 0.0, 1000.0) == pytest.approx(26.0)
 
 
+def test_stage_bar_total_follows_the_limit_that_ends_the_stage():
+    from semloco.rl.train import stage_steps_expected
+
+    # 100 s left at 1000 steps/s: 100 000 more steps, far below a 2 G step limit
+    assert stage_steps_expected(2_000_000_000, 50_000, 20.0, 120.0, 1000.0) == 150_000
+    # the step limit comes first
+    assert stage_steps_expected(60_000, 50_000, 20.0, 120.0, 1000.0) == 60_000
+    # budget spent, or no rate measured yet, or no time limit
+    assert stage_steps_expected(60_000, 50_000, 130.0, 120.0, 1000.0) == 50_000
+    assert stage_steps_expected(60_000, 0, 0.0, 120.0, None) == 60_000
+    assert stage_steps_expected(60_000, 10, 1.0, math.inf, 1000.0) == 60_000
+
+
 def test_asynchronous_collector_run_resumes_with_continuous_metrics(tmp_path):
     """``async_collection``: the learner trains while a collector process collects; a stopped and
     resumed run continues its counters and its curves (envs restart in new processes)."""

@@ -303,9 +303,10 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
             row = {"stage": st.name, "time_s": elapsed, "env_steps_total": steps_before + trainer.env_steps, **m}
             log.write(row)
             last = row
-            bar.update(trainer.frames_per_batch)
             sps = m["steps_per_s"] if sps is None else 0.9 * sps + 0.1 * m["steps_per_s"]
             eta = run_eta_s(cfg, stages[pos:], trainer.env_steps, elapsed, elapsed_before, sps)
+            bar.total = stage_steps_expected(st.max_env_steps, trainer.env_steps, elapsed, budget, sps)
+            bar.update(trainer.frames_per_batch)
             bar.set_postfix({"sps": f"{m['steps_per_s']:.0f}", "R": f"{m['reward']:.3f}",
                              "vx": f"{m['forward_velocity']:.2f}/{m['command_vx']:.2f}",
                              "falls": f"{m.get('fall_rate', float('nan')):.2f}",
@@ -395,6 +396,17 @@ def run_eta_s(cfg: TrainConfig, stages: list[int], env_steps: int, elapsed: floa
     for i in stages[1:]:
         t += min(cfg.stage_budget_s(i, t), cfg.stages[i].max_env_steps / steps_per_s)
     return t - elapsed_before - elapsed
+
+
+def stage_steps_expected(max_env_steps: int, env_steps: int, elapsed: float, budget_s: float,
+                         steps_per_s: float | None) -> int:
+    """Env steps the stage will have at its end: ``max_env_steps``, or fewer when its time budget
+    (``budget_s``, ``elapsed`` s trained) runs out first at ``steps_per_s`` (the progress bar's
+    total, so that its percentage and ETA follow whichever limit ends the stage)."""
+    if steps_per_s is None or not steps_per_s > 0 or not math.isfinite(budget_s):
+        return max_env_steps
+    by_time = env_steps + int(max(0.0, budget_s - elapsed) * steps_per_s)
+    return max(env_steps, min(max_env_steps, by_time))
 
 
 def slim_checkpoint(source: str | Path, target: str | Path) -> Path:
