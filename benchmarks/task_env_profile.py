@@ -1,22 +1,29 @@
 """Where a task-env step spends its time: cProfile of the cpu preset's stage-1 env, every transform.
 
     python benchmarks/task_env_profile.py                 # N = 256, MuJoCo on one thread, 30 steps
+    python benchmarks/task_env_profile.py --ops           # also the torch operations per step, by part
 
 Prints the CPU milliseconds per env step (all N envs) of MuJoCo's rollout, the env's own step and
 observation, and each semloco function that takes ≥ 0.5 ms, by cumulative time (a function's
 callees included), from a cProfile of ``--steps`` steps after 10 warm-up steps. cProfile adds its
 own overhead to every Python call, so the parts sum to more than an unprofiled step.
+
+``--ops`` then counts the torch (ATen) operations each part launches per env step: the base env's
+step and observation and each transform's hooks. On tensors of a few hundred numbers an operation
+costs about as much to launch as to run, so the count says where fusing kernels could save time.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import collections
 import pstats
 import time
 from dataclasses import replace
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from _common import stepping_action
 from semloco.rl.config import apply_overrides, preset
@@ -28,6 +35,7 @@ def main():
     p.add_argument("--preset", default="cpu")
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
+    p.add_argument("--ops", action="store_true", help="also count the torch operations per step, by part")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.steps < 1:
@@ -50,6 +58,7 @@ def main():
         td = env.step_mdp(env.step(td))
     prof.disable()
     total = (time.process_time() - t) / a.steps * 1e3
+    ops = count_operations(env, td, a.steps) if a.ops else None
     env.close()
     stats = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
     rows = []
@@ -64,6 +73,54 @@ def main():
     print(f"preset {a.preset}, N = {n}, MuJoCo threads {a.nthread}: {total:.1f} CPU ms per step (profiled)")
     for ms, label in sorted(rows, reverse=True):
         print(f"{ms:7.2f} ms  {label}")
+    if ops is not None:
+        print(f"\ntorch operations per env step ({sum(ops.values()):.0f} in all), by part:")
+        for label, count in sorted(ops.items(), key=lambda kv: -kv[1]):
+            print(f"{count:7.0f}  {label}")
+
+
+class _OperationCounter(TorchDispatchMode):
+    """Counts every ATen operation under the part named by ``self.part``."""
+
+    def __init__(self):
+        super().__init__()
+        self.part = "env (TorchRL's step and step_mdp)"
+        self.counts = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.counts[self.part] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _attribute(counter: _OperationCounter, obj, method: str, part: str) -> None:
+    inner = getattr(obj, method)
+
+    def counted(*args, **kwargs):
+        outer, counter.part = counter.part, part
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            counter.part = outer
+    setattr(obj, method, counted)  # on this instance only: the benchmark's own env
+
+
+def count_operations(env, td, steps: int) -> dict[str, float]:
+    """ATen operations per env step of ``env`` (a task env), by the part that launched them."""
+    counter = _OperationCounter()
+    base = env.base_env
+    _attribute(counter, base, "_step", "base env: step (physics call, state)")
+    _attribute(counter, base, "_observe", "base env: observation")
+    _attribute(counter, base, "_reset", "base env: resets")
+    for i, t in enumerate(env.transform):
+        for hook in ("_step", "_call", "_reset"):
+            if hook in type(t).__dict__:
+                _attribute(counter, t, hook, f"transform {i}: {type(t).__name__}")
+    n = env.batch_size[0]
+    with counter:
+        for i in range(steps):
+            td["action"] = stepping_action(i, n)
+            td = env.step_mdp(env.step(td))
+    return {part: count / steps for part, count in counter.counts.items()}
 
 
 if __name__ == "__main__":
