@@ -8,9 +8,10 @@ observation, and each semloco function that takes ≥ 0.5 ms, by cumulative time
 callees included), from a cProfile of ``--steps`` steps after 10 warm-up steps. cProfile adds its
 own overhead to every Python call, so the parts sum to more than an unprofiled step.
 
-``--ops`` then counts the torch (ATen) operations each part launches per env step: the base env's
-step and observation and each transform's hooks. On tensors of a few hundred numbers an operation
-costs about as much to launch as to run, so the count says where fusing kernels could save time.
+``--ops`` then counts the torch (ATen) operations each part dispatches per env step: the base env's
+step (resets inside it included) and observation, and each transform's hooks. Views and scalar reads
+count too, though they launch no kernel. On tensors of a few hundred numbers an operation costs
+about as much to dispatch as to run, so the count says where fusing kernels could save time.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dataclasses import replace
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+from torchrl.envs import Transform
 
 from _common import stepping_action
 from semloco.rl.config import apply_overrides, preset
@@ -113,12 +115,13 @@ def count_operations(env, td, steps: int) -> dict[str, float]:
     _attribute(counter, base, "_reset", "base env: resets")
     for i, t in enumerate(env.transform):
         for hook in ("_step", "_call", "_reset"):
-            if hook in type(t).__dict__:
+            if getattr(type(t), hook) is not getattr(Transform, hook):  # its own or a parent's override
                 _attribute(counter, t, hook, f"transform {i}: {type(t).__name__}")
     n = env.batch_size[0]
+    actions = [stepping_action(i, n) for i in range(steps)]  # made outside the count
     with counter:
-        for i in range(steps):
-            td["action"] = stepping_action(i, n)
+        for action in actions:
+            td["action"] = action
             td = env.step_mdp(env.step(td))
     return {part: count / steps for part, count in counter.counts.items()}
 

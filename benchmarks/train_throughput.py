@@ -18,8 +18,9 @@ the machine's cores without a gap: an estimate of the training rate that no sche
 (threads, processes, asynchronous collection) could beat on this machine. Another schedule does a
 little more or less work, and the machine's speed moves within a run, so it is not a strict bound.
 Then the *lag-free bound*: collection and update one after the other (every batch from the policy
-the last update left, as the presets train), with the task env's transforms and observations made
-free: the bare env's seconds for a batch, plus what the policy and collector add, plus the update.
+the last update left, as the presets train), with the task env's transforms made free: the bare
+env's seconds for a batch (its own step and observation), plus what the policy and collector add,
+plus the update as the trainer runs it.
 
 ``--profile`` runs the trainer as it was before issue 13 (:class:`LegacyTrainer`, kept here as the
 baseline) and the current one alternately, iteration by iteration, on envs of the same config, and
@@ -507,9 +508,9 @@ def main():
           f"cores = {r_bound:.0f} steps/s, {r_bound / r_ref:.2f} × bare env, if every part overlapped "
           f"perfectly (an estimate of the most any schedule of this work could train)")
     r_free = batch / lag_free_seconds(batch, r_ref, r_task, r_collect, t_update)
-    print(f"lag-free bound: {r_free:.0f} steps/s, {r_free / r_ref:.2f} × bare env: collection and update one after "
-          f"the other (no lag), with the task env's transforms and observations free (the bare env's time, the "
-          f"policy's and collector's, then the update)")
+    print(f"lag-free bound: {r_free:.0f} steps/s, {r_free / r_ref:.3f} × bare env: collection and update one after "
+          f"the other (no lag), with the task env's transforms free (the bare env's time, the policy's and "
+          f"collector's, then the update as timed above)")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:
@@ -518,10 +519,10 @@ def main():
 
 def lag_free_seconds(batch: int, r_bare: float, r_task: float, r_collect: float, t_update: float) -> float:
     """Seconds per iteration of a synchronous trainer (each batch collected by the policy that the
-    previous update left) whose task env cost no more than the bare env: ``batch`` steps at the bare
-    env's ``r_bare`` steps/s, plus what the collector and policy add to the task env (``r_collect``
-    against ``r_task``), plus the update's ``t_update`` s. No lag-free schedule of the present
-    policy, collector and update trains faster than ``batch`` over this."""
+    previous update left) whose transforms cost nothing: ``batch`` steps at the bare env's
+    ``r_bare`` steps/s, plus what the collector and policy add to the task env (``r_collect``
+    against ``r_task``), plus the update's ``t_update`` s. A trainer that runs this update after
+    each collection trains no faster than ``batch`` over this."""
     return batch / r_bare + max(0.0, batch / r_collect - batch / r_task) + t_update
 
 

@@ -183,6 +183,8 @@ def test_stage_bar_total_follows_the_limit_that_ends_the_stage():
     assert stage_steps_expected(60_000, 50_000, 130.0, 120.0, 1000.0) == 50_000
     assert stage_steps_expected(60_000, 0, 0.0, 120.0, None) == 60_000
     assert stage_steps_expected(60_000, 10, 1.0, math.inf, 1000.0) == 60_000
+    # whole batches: 100.5 s left at 1000 steps/s is 100 500 steps, i.e. 50 more batches of 2 048
+    assert stage_steps_expected(2_000_000_000, 2048, 19.5, 120.0, 1000.0, batch=2048) == 2048 * 51
 
 
 def test_asynchronous_collector_run_resumes_with_continuous_metrics(tmp_path):

@@ -298,14 +298,18 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
                 break
             t = time.perf_counter()
             m = trainer.iteration()
-            elapsed += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            elapsed += dt
             total_iters += 1
             row = {"stage": st.name, "time_s": elapsed, "env_steps_total": steps_before + trainer.env_steps, **m}
             log.write(row)
             last = row
-            sps = m["steps_per_s"] if sps is None else 0.9 * sps + 0.1 * m["steps_per_s"]
+            # The ETAs use the rate of whole iterations (bookkeeping included), the clock of the budgets.
+            rate = trainer.frames_per_batch / dt
+            sps = rate if sps is None else 0.9 * sps + 0.1 * rate
             eta = run_eta_s(cfg, stages[pos:], trainer.env_steps, elapsed, elapsed_before, sps)
-            bar.total = stage_steps_expected(st.max_env_steps, trainer.env_steps, elapsed, budget, sps)
+            bar.total = stage_steps_expected(st.max_env_steps, trainer.env_steps, elapsed, budget, sps,
+                                             trainer.frames_per_batch)
             bar.update(trainer.frames_per_batch)
             bar.set_postfix({"sps": f"{m['steps_per_s']:.0f}", "R": f"{m['reward']:.3f}",
                              "vx": f"{m['forward_velocity']:.2f}/{m['command_vx']:.2f}",
@@ -399,13 +403,14 @@ def run_eta_s(cfg: TrainConfig, stages: list[int], env_steps: int, elapsed: floa
 
 
 def stage_steps_expected(max_env_steps: int, env_steps: int, elapsed: float, budget_s: float,
-                         steps_per_s: float | None) -> int:
+                         steps_per_s: float | None, batch: int = 1) -> int:
     """Env steps the stage will have at its end: ``max_env_steps``, or fewer when its time budget
-    (``budget_s``, ``elapsed`` s trained) runs out first at ``steps_per_s`` (the progress bar's
-    total, so that its percentage and ETA follow whichever limit ends the stage)."""
+    (``budget_s``, ``elapsed`` s trained) runs out first at ``steps_per_s``. The stage trains whole
+    batches of ``batch`` steps while time is left, so the budget's share rounds up to a batch. The
+    progress bar's total: its percentage and ETA follow whichever limit ends the stage."""
     if steps_per_s is None or not steps_per_s > 0 or not math.isfinite(budget_s):
         return max_env_steps
-    by_time = env_steps + int(max(0.0, budget_s - elapsed) * steps_per_s)
+    by_time = env_steps + batch * math.ceil(max(0.0, budget_s - elapsed) * steps_per_s / batch)
     return max(env_steps, min(max_env_steps, by_time))
 
 
