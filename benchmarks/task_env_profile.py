@@ -76,22 +76,40 @@ def main():
     for ms, label in sorted(rows, reverse=True):
         print(f"{ms:7.2f} ms  {label}")
     if ops is not None:
-        print(f"\ntorch operations per env step ({sum(ops.values()):.0f} in all), by part:")
-        for label, count in sorted(ops.items(), key=lambda kv: -kv[1]):
+        parts, sizes = ops
+        print(f"\ntorch operations per env step ({sum(parts.values()):.0f} in all), by part:")
+        for label, count in sorted(parts.items(), key=lambda kv: -kv[1]):
             print(f"{count:7.0f}  {label}")
+        print("\nby their largest input: operations per step, ms per step inside them (wall clock, the "
+              "count's own overhead of a few µs per operation included)")
+        for label, count, ms in sizes:
+            print(f"{count:7.0f} {ms:7.2f} ms  {label}")
+
+
+SIZE_BINS = (1024, 16384, 262144)
+"""Bins of an operation's largest input (elements): ≤ 1 k, ≤ 16 k, ≤ 256 k, more."""
 
 
 class _OperationCounter(TorchDispatchMode):
-    """Counts every ATen operation under the part named by ``self.part``."""
+    """Counts every ATen operation under the part named by ``self.part``, and by the size of its
+    largest tensor input, with the wall-clock seconds spent inside the operations of each size."""
 
     def __init__(self):
         super().__init__()
         self.part = "env (TorchRL's step and step_mdp)"
         self.counts = collections.Counter()
+        self.by_size = collections.Counter()
+        self.seconds_by_size = collections.Counter()
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.counts[self.part] += 1
-        return func(*args, **(kwargs or {}))
+        size = max((a.numel() for a in args if isinstance(a, torch.Tensor)), default=0)
+        size_bin = sum(size > b for b in SIZE_BINS)
+        t = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        self.seconds_by_size[size_bin] += time.perf_counter() - t
+        self.by_size[size_bin] += 1
+        return out
 
 
 def _attribute(counter: _OperationCounter, obj, method: str, part: str) -> None:
@@ -106,8 +124,9 @@ def _attribute(counter: _OperationCounter, obj, method: str, part: str) -> None:
     setattr(obj, method, counted)  # on this instance only: the benchmark's own env
 
 
-def count_operations(env, td, steps: int) -> dict[str, float]:
-    """ATen operations per env step of ``env`` (a task env), by the part that launched them."""
+def count_operations(env, td, steps: int) -> tuple[dict[str, float], list[tuple[str, float, float]]]:
+    """ATen operations per env step of ``env`` (a task env), by the part that dispatched them, and
+    by size: ``(label, operations per step, ms per step inside them)`` per bin of :data:`SIZE_BINS`."""
     counter = _OperationCounter()
     base = env.base_env
     _attribute(counter, base, "_step", "base env: step (physics call, state)")
@@ -123,7 +142,10 @@ def count_operations(env, td, steps: int) -> dict[str, float]:
         for action in actions:
             td["action"] = action
             td = env.step_mdp(env.step(td))
-    return {part: count / steps for part, count in counter.counts.items()}
+    labels = [f"<= {b // 1024} k elements" for b in SIZE_BINS] + [f"> {SIZE_BINS[-1] // 1024} k elements"]
+    sizes = [(label, counter.by_size[i] / steps, 1e3 * counter.seconds_by_size[i] / steps)
+             for i, label in enumerate(labels)]
+    return {part: count / steps for part, count in counter.counts.items()}, sizes
 
 
 if __name__ == "__main__":
