@@ -168,6 +168,29 @@ def test_foot_driven_into_a_box_contacts_only_when_rigid(mode):
         assert flagged  # ... but the foot sphere overlapping it is reported
 
 
+def test_a_reset_leaves_the_contacts_of_the_step_before_as_they_were():
+    """The collector stores a step after the resets it triggers: resetting must not clear the
+    contact flags already handed out with that step."""
+    from tensordict import TensorDict
+
+    env = make_env(num_envs=2, obstacle_mode="rigid", density=2.0, init_yaw_range=0.0, init_joint_noise=0.0)
+    td = env.reset()
+    env.set_obstacles(torch.ones(2, dtype=torch.bool), _box_ahead_of_front_left_foot(env, td))
+    action = torch.zeros(2, 12)
+    action[:, 1], action[:, 2] = -2.5, 1.0  # FL thigh forward: the foot swings into the box
+    for _ in range(40):
+        td["action"] = action
+        out = env.step(td)
+        nxt = out["next"]
+        if nxt[keys.FOOT_OBSTACLE_CONTACT][:, 0].all():
+            break
+        td = env.step_mdp(out)
+    flags = nxt[keys.FOOT_OBSTACLE_CONTACT].clone()
+    assert flags[:, 0].all()
+    env.reset(TensorDict({"_reset": torch.ones(2, 1, dtype=torch.bool)}, batch_size=[2]))
+    assert torch.equal(nxt[keys.FOOT_OBSTACLE_CONTACT], flags)
+
+
 def test_rigid_obstacles_never_collide_with_floor_or_each_other():
     env = make_env(num_envs=1, obstacle_mode="rigid", density=25.0)
     env.reset()

@@ -157,6 +157,13 @@ def test_ablation_chains_pass_check_env_specs(ablation):
         assert (td[ob.OBS_MAPS][:, :, 1] == 0).all()
 
 
+def test_grid_curriculum_samples_zero_commands_without_touching_the_generator():
+    g = torch.Generator().manual_seed(0)
+    cmd, cell = GridCurriculum(CommandConfig()).sample(0, g)
+    assert cmd.shape == (0, 3) and cell.shape == (0,)
+    assert torch.equal(g.get_state(), torch.Generator().manual_seed(0).get_state())
+
+
 def test_velocity_command_in_a_compose_on_the_real_env():
     base = Go2Env(EnvConfig(num_envs=4, nthread=1, obstacle_mode="none"))
     env = TransformedEnv(base, Compose(VelocityCommand(CommandConfig(fixed=(0.4, 0.0, 0.1)))))

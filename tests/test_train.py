@@ -44,6 +44,48 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     assert summary["versions"]["torch"].startswith(torch.__version__.split("+")[0])
 
 
+def test_resume_from_a_stage_end_goes_on_with_the_next_stage(tmp_path):
+    """Killed after a stage's end checkpoint, before the next stage wrote one: the resume neither
+    retrains nor re-probes the finished stage, and ends as the uninterrupted run did."""
+    import shutil
+
+    over = TINY + ["probe_seconds=0.2"]
+    cfg = build_config("smoke", over, None, 3)
+    summary_a = train(cfg, tmp_path / "a", overrides=over, progress=False)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    ckpt = load_checkpoint(tmp_path / "b" / "virtual.pt")  # what latest.pt held at stage 1's end
+    assert ckpt["stage_done"] and "virtual" in ckpt["summary"]["stages"]
+    summary_b = train(cfg, tmp_path / "b", resume=ckpt, overrides=over, progress=False)
+    assert summary_b["stages"]["virtual"] == summary_a["stages"]["virtual"]  # kept, not re-probed
+    a, b = _params(tmp_path / "a" / "rigid.pt"), _params(tmp_path / "b" / "rigid.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = list(csv.DictReader(open(tmp_path / "b" / "metrics.csv")))
+    assert [(r["stage"], int(r["iteration"])) for r in rows] == \
+        [("virtual", i) for i in (1, 2, 3, 4)] + [("rigid", 1), ("rigid", 2)]
+    # a larger step limit on resume trains the finished stage on
+    longer = over + ["stages.0.max_env_steps=160"]
+    shutil.copytree(tmp_path / "a", tmp_path / "c")
+    summary_c = train(build_config("smoke", longer, None, 3), tmp_path / "c", resume=ckpt, overrides=longer,
+                      progress=False)
+    assert summary_c["stages"]["virtual"]["env_steps"] == 160
+
+
+def test_convergence_count_survives_a_resume(tmp_path):
+    """A stage that ends once its test held for 10 iterations in a row ends at the same iteration
+    when the run is stopped and resumed in between."""
+    over = TINY + ["stages.0.max_env_steps=100000", "stages.0.stop_when_converged=true",
+                   "stages.0.converged_velocity_ratio=-1e9", "stages.0.converged_fall_rate=1.0",
+                   "stages.0.density.enabled=false", "stages.1.max_env_steps=32", "probe_seconds=0"]
+    cfg = build_config("smoke", over, None, 3)
+    full = train(cfg, tmp_path / "a", overrides=over, progress=False)
+    train(cfg, tmp_path / "b", overrides=over, progress=False, max_iterations=6)
+    ckpt = load_checkpoint(tmp_path / "b" / "latest.pt")
+    assert ckpt["converged_iterations"] == 6
+    resumed = train(cfg, tmp_path / "b", resume=ckpt, overrides=over, progress=False)
+    assert full["stages"]["virtual"]["iterations"] == resumed["stages"]["virtual"]["iterations"] == 10
+
+
 def test_checkpoints_load_weights_only_and_hold_no_code(tmp_path):
     cfg = build_config("smoke", TINY, None, 0)
     train(cfg, tmp_path, overrides=TINY, progress=False, max_iterations=2)

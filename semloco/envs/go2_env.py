@@ -343,10 +343,11 @@ class Go2Env(EnvBase):
         ids = mask.nonzero().squeeze(1)
         if len(ids):
             self._reset_envs(mask, ids)
-        for name, v in self._last_contacts.items():
-            if v is None:  # virtual foot contacts are recomputed from the geometry
-                continue
-            v[mask] = False
+        # Not in place: the step before handed these tensors out, and the collector stores that
+        # step after the resets it triggers.
+        self._last_contacts = {name: None if v is None else  # virtual foot contacts: from the geometry
+                               v.masked_fill(mask.reshape(n, *[1] * (v.dim() - 1)), False)
+                               for name, v in self._last_contacts.items()}
         return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool))
 
     def _reset_envs(self, mask: torch.Tensor, ids: torch.Tensor) -> None:

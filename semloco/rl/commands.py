@@ -84,7 +84,9 @@ class GridCurriculum:
                                  -1).reshape(-1, 3)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``n`` commands ``[n, 3]`` and their cells ``[n]``."""
+        """``n`` commands ``[n, 3]`` and their cells ``[n]`` (``n = 0``: empty, the generator untouched)."""
+        if n == 0:  # multinomial refuses zero samples (a reset whose mask selects no env)
+            return self.centres[:0].clone(), torch.zeros(0, dtype=torch.long)
         cell = torch.multinomial(self.weights, n, replacement=True, generator=generator)
         u = torch.rand(n, 3, generator=generator) - 0.5
         return self.centres[cell] + u * self.widths, cell

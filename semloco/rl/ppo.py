@@ -100,14 +100,19 @@ class Advantage:
     only those next states get a pass of their own.
     """
 
-    def __init__(self, value_module, ppo: PPOConfig):
+    def __init__(self, value_module, ppo: PPOConfig, collected_features: bool = True):
+        """``collected_features``: a critic on the actor's map features reads those the policy wrote
+        while collecting (the same numbers when the collecting policy has the learner's weights;
+        ``False`` for asynchronous batches, whose policy is an update behind: the encoder reruns)."""
         self.value_module = value_module
+        self.collected_features = collected_features
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=None, average_gae=False)
 
     @torch.no_grad()
     def __call__(self, data: TensorDictBase, executor: ThreadPoolExecutor | None = None) -> TensorDictBase:
         """``executor``: runs the critic on half the envs' root states beside this thread's half."""
-        in_keys = list(self.value_module.in_keys) + list(getattr(self.value_module, "optional_keys", []))
+        optional = list(getattr(self.value_module, "optional_keys", [])) if self.collected_features else []
+        in_keys = list(self.value_module.in_keys) + optional
         nxt = data.get("next")
         roots = data.select(*in_keys, strict=False)
         if executor is not None and roots.shape[0] > 1:
@@ -131,9 +136,9 @@ class Advantage:
         return self.value_module(states).get("state_value")
 
 
-def make_advantage(value_module, ppo: PPOConfig) -> Advantage:
+def make_advantage(value_module, ppo: PPOConfig, collected_features: bool = True) -> Advantage:
     """The advantage estimator of PPO (:class:`Advantage`)."""
-    return Advantage(value_module, ppo)
+    return Advantage(value_module, ppo, collected_features)
 
 
 class SemLocoPPOLoss(ClipPPOLoss):
@@ -291,7 +296,7 @@ class PPOTrainer:
             self.log_std_param.data.copy_(log_std)
         self.value = make_critic(self.critic_net, self.actor_net).to(self.device)
         self.loss = self._make_loss()
-        self.gae = make_advantage(self.value, ppo)
+        self.gae = make_advantage(self.value, ppo, collected_features=not async_collection)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
         self._actor_loss, self._critic_thread = None, None
         # Only where the second thread has a core to itself: a critic on the actor's map features
@@ -595,8 +600,8 @@ class PPOTrainer:
         self.learning_rate = state["learning_rate"]
         self.iterations, self.env_steps = state["iterations"], state["env_steps"]
         self.generator.set_state(state["generator"])
-        self.episodes.load_state_dict(state["episodes"])
-        if self.env is not None and "env" in state:
+        if self.env is not None and "env" in state:  # the episodes go on; in new processes they start afresh
+            self.episodes.load_state_dict(state["episodes"])
             load_env_state_dict(self.env, state["env"])
             carrier = TensorDict.from_dict(state["carrier"], batch_size=self.collector._carrier.batch_size)
             self.collector._carrier.update(carrier)

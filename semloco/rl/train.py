@@ -246,6 +246,10 @@ def _train(cfg, out, resume, overrides, progress, limits, loggers, stop: _StopRe
         log.close()
 
 
+CONVERGED_ITERATIONS = 10
+"""A stage with ``stop_when_converged`` ends after this many iterations in a row meet its test."""
+
+
 def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, device) -> dict:
     """The stages from ``resume``'s (or the first); ``limits``: ``(max_iterations, deadline)`` (None: none)."""
     max_iterations, deadline = limits
@@ -269,27 +273,35 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
             trainer = PPOTrainer(task, cfg.ppo, cfg.networks, device=device, actor=actor, critic=critic,
                                  log_std=log_std, workers=cfg.workers, async_collection=cfg.async_collection)
         elapsed = 0.0
+        good = 0  # iterations in a row that met the convergence test
+        finished = False  # resumed from the checkpoint written at this stage's end
         if resume is not None and pos == start_pos:
             trainer.load_state_dict(resume["trainer"])
             elapsed = resume["stage_elapsed_s"]
+            good = resume.get("converged_iterations", 0)
+            finished = resume.get("stage_done", False)
         budget = cfg.stage_budget_s(si, elapsed_before)
         last_save = time.monotonic()
 
-        def save(path):
+        def save(path, stage_done=False):
             nonlocal last_save
             _checkpoint(path, cfg, overrides, si, trainer, elapsed, summary, total_iters, steps_before,
-                        elapsed_before, log)
+                        elapsed_before, log, good, stage_done)
             if path.name == "latest.pt":  # a snapshot is no checkpoint to resume from: it keeps the clock
                 last_save = time.monotonic()
 
+        # Resumed at the stage's end with nothing left to train (larger limits train on): its probe
+        # and summary are in the checkpoint, and the networks go on to the next stage.
+        done = finished and ((st.stop_when_converged and good >= CONVERGED_ITERATIONS)
+                             or not (trainer.env_steps < st.max_env_steps and elapsed < budget))
         bar = tqdm(total=st.max_env_steps, initial=trainer.env_steps, unit="step", unit_scale=True,
-                   desc=f"stage {pos + 1}/{len(stages)} {st.name}", disable=not progress, dynamic_ncols=True)
+                   desc=f"stage {pos + 1}/{len(stages)} {st.name}", disable=not progress or done,
+                   dynamic_ncols=True)
         first_iteration = trainer.iterations  # > 0 when resumed: nothing new to save before it moves
-        good = 0
         last = {}
         interrupted = False
         sps = None
-        while trainer.env_steps < st.max_env_steps and elapsed < budget:
+        while not done and trainer.env_steps < st.max_env_steps and elapsed < budget:
             if stop.signum is not None:
                 break
             if (max_iterations is not None and total_iters >= max_iterations) or \
@@ -320,7 +332,7 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
                       and m.get("fall_rate", 1.0) <= st.converged_fall_rate
                       and (not st.density.enabled or m.get("density_mean", 0.0) >= 0.8 * st.density.maximum))
                 good = good + 1 if ok else 0
-                if good >= 10:
+                if good >= CONVERGED_ITERATIONS:
                     break
             if trainer.iterations % cfg.checkpoint_every == 0 or \
                     (cfg.checkpoint_minutes and time.monotonic() - last_save >= 60 * cfg.checkpoint_minutes):
@@ -342,17 +354,18 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
             save(out / "latest.pt")
             trainer.close()
             return summary
-        probe = (velocity_probe(trainer.policy, task, num_envs=min(64, cfg.num_envs), seconds=cfg.probe_seconds)
-                 if cfg.probe_seconds > 0 else {})
-        summary["stages"][st.name] = {
-            **probe,
-            "iterations": trainer.iterations, "env_steps": trainer.env_steps, "wall_s": round(elapsed, 1),
-            "forward_velocity": last.get("forward_velocity"), "command_vx": last.get("command_vx"),
-            "fall_rate": last.get("fall_rate"), "episode_return": last.get("episode_return"),
-            "steps_per_s": last.get("steps_per_s"), "budget_s": round(budget, 1),
-        }
-        save(out / f"{st.name}.pt")
-        save(out / "latest.pt")
+        if not done:
+            probe = (velocity_probe(trainer.policy, task, num_envs=min(64, cfg.num_envs), seconds=cfg.probe_seconds)
+                     if cfg.probe_seconds > 0 else {})
+            summary["stages"][st.name] = {
+                **probe,
+                "iterations": trainer.iterations, "env_steps": trainer.env_steps, "wall_s": round(elapsed, 1),
+                "forward_velocity": last.get("forward_velocity"), "command_vx": last.get("command_vx"),
+                "fall_rate": last.get("fall_rate"), "episode_return": last.get("episode_return"),
+                "steps_per_s": last.get("steps_per_s"), "budget_s": round(budget, 1),
+            }
+            save(out / f"{st.name}.pt", stage_done=True)
+            save(out / "latest.pt", stage_done=True)
         actor, critic = trainer.actor_net, trainer.critic_net
         log_std = trainer.log_std_param.detach().clone()
         steps_before += trainer.env_steps
@@ -370,10 +383,13 @@ def _stages_loop(cfg, out, resume, overrides, progress, limits, log, stop, devic
 
 
 def _checkpoint(path, cfg, overrides, stage, trainer, elapsed, summary, total_iters, steps_before, elapsed_before,
-                log):
+                log, converged_iterations=0, stage_done=False):
+    """``stage_done``: written at the stage's end (probe and summary done); a resume from it goes on
+    with the next stage. ``converged_iterations``: the convergence test's count of iterations in a row."""
     save_checkpoint(path, {
         "format": CHECKPOINT_FORMAT, "preset": cfg.preset, "overrides": list(overrides),
         "ablation": cfg.ablation, "seed": cfg.seed, "stage": stage, "stage_elapsed_s": elapsed,
+        "stage_done": stage_done, "converged_iterations": converged_iterations,
         "total_iterations": total_iters, "steps_before_stage": steps_before,
         "elapsed_before_stage_s": elapsed_before,
         "summary": json.loads(json.dumps(summary)), "trainer": trainer.state_dict(), "loggers": log.state(),

@@ -154,7 +154,7 @@ def scale_maps(maps: torch.Tensor, config: ObservationConfig) -> torch.Tensor:
 class PrivilegedObservation(Transform):
     """The critic's extra inputs and the velocity estimator's label.
 
-    Writes ``critic_state [N, 45]`` (true body-frame velocity, base height, planned footholds in the
+    Writes ``critic_state [N, 41]`` (true body-frame velocity, base height, planned footholds in the
     heading frame, their safe flags, foot contacts, swing schedule and progress, body contacts;
     layout :data:`semloco.rl.observation.CRITIC_STATE_PARTS`), ``critic_maps [N, 2, 30, 24]`` (the
     noiseless maps, ``keys.MAPS_TRUE``) and ``lin_vel_target [N, 3]`` (true body-frame velocity).
