@@ -129,6 +129,16 @@ def test_a_foot_leaving_the_box_it_stood_in_is_not_counted_twice():
     assert ev.colliding[:, 0, 0].nonzero().flatten().tolist() == [4]
 
 
+def test_a_swing_that_never_leaves_a_virtual_box_lands_in_it_again_and_collides():
+    #        t: 0  1  2  3  4  5  6  7  8  9 10
+    floor = [1, 1, 0, 0, 1, 1, 1, 0, 0, 0, 1]
+    touch = [0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1]   # lands in a tall box, swings inside it, lands in it
+    ev = _foot0(floor, touch, [0, 0, 0, 0, .3, .3, .3, .3, .3, .3, .3])
+    assert ev.touchdown[:, 0, 0].nonzero().flatten().tolist() == [4, 10]
+    assert ev.colliding[:, 0, 0].nonzero().flatten().tolist() == [4, 10]
+    torch.testing.assert_close(ev.harm[:, 0, 0].sum(), torch.tensor(0.6))
+
+
 def test_stance_contacts_and_the_first_landing_do_not_count():
     # Standing on a box from the first landing: no footstep, no collision.
     ev = _foot0([0, 0, 0, 1, 1, 1], [0, 0, 0, 1, 1, 1], rigid=True)

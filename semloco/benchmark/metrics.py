@@ -142,7 +142,8 @@ class FootstepCounter:
       keeps the swing open; two supported steps in a row are stance, whose contacts are not
       counted;
     * a contact that continues without a break from a supported step (a foot leaving the box it
-      stood on) belongs to that stance and is not counted again in the next swing.
+      stood on) belongs to that stance and is not counted again in the next swing, unless the
+      swing lands while it lasts (a foot that never left a virtual box lands in it again).
 
     Example:
         >>> counter = FootstepCounter(num_envs=2)
@@ -186,10 +187,12 @@ class FootstepCounter:
         support, obstacle = support.bool(), obstacle.bool()
         phi = torch.ones_like(self.harm) if cost is None else cost.to(self.harm.dtype)
         zero = torch.zeros_like(self.harm)
-        new_touch = obstacle & ~self.carried
+        touchdown = support & (self.air_steps >= self.min_air_steps)
+        # A touchdown on an obstacle always collides, even when the overlap never broke since the
+        # foot lifted off inside the same (virtual) box or a cluster of them.
+        new_touch = obstacle & (~self.carried | touchdown)
         touched = self.touched | new_touch
         harm = torch.maximum(self.harm, torch.where(new_touch, phi, zero))
-        touchdown = support & (self.air_steps >= self.min_air_steps)
         colliding = touchdown & touched
         standing = support & (self.air_steps == 0)          # supported on the step before too
         events = FootstepEvents(touchdown, colliding, torch.where(colliding, harm, zero),
