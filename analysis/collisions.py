@@ -45,7 +45,7 @@ import torch  # noqa: E402
 from semloco import keys  # noqa: E402
 from semloco.cli import Parser  # noqa: E402
 from semloco.benchmark.metrics import (  # noqa: E402
-    FOOT_RADIUS, TOUCH_MARGIN, count_footsteps, support_contact, touched_cost)
+    FOOT_RADIUS, TOUCH_MARGIN, count_footsteps, ratio_ci, support_contact, touched_cost)
 from semloco.trajlog import DONE, NEAR_AABB, NEAR_HEIGHT, NEAR_VALID, Trajectory, load_trajectory  # noqa: E402
 
 TRIAL_KEY = "eval_trial"
@@ -83,6 +83,10 @@ class Footsteps:
     touched_height: torch.Tensor
     """Height of the tallest box the foot came within touching distance of while it collided on
     this footstep (m; 0 where it collided with none of the logged boxes or did not collide)."""
+    trial: torch.Tensor | None = None
+    """The benchmark trial of each footstep (long), for C's interval clustered by trial."""
+    trials: torch.Tensor | None = None
+    """Every trial the log ran (sorted, unique), those without a footstep included."""
 
 
 def box_clearance(points: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -123,13 +127,29 @@ def footsteps(log: Trajectory, avoid: float = AVOID_DISTANCE) -> Footsteps:
     target_gap = box_clearance(target, boxes, valid)                            # [T, N, 4]
     foot_gap = box_clearance(foot_xy, boxes, valid)
     moved = (target - log[keys.FOOT_RAIBERT_WORLD]).norm(dim=-1)
+    trial = (log[TRIAL_KEY].reshape(t_len, n).long() if TRIAL_KEY in log
+             else torch.zeros(t_len, n, dtype=torch.long))
     return Footsteps(
         landed_on=ev.landed_on[step], swing_only=(ev.colliding & ~ev.landed_on)[step],
         target_clearance=target_gap[step], foot_clearance=foot_gap[step],
         error=(foot_xy - target).norm(dim=-1)[step], avoidance=moved[step] >= avoid,
         stance_contacts=int((ev.stance_contact & active[..., None]).sum()),
         touched_height=ev.harm[step],
+        trial=trial[..., None].expand_as(step)[step], trials=torch.unique(trial[active]),
     )
+
+
+def c_interval(steps: Footsteps) -> tuple[float | None, float | None]:
+    """C's 95 % interval (%), clustered by trial as the benchmark's (:func:`ratio_ci`)."""
+    if steps.trial is None or steps.trials is None or not steps.trials.numel():
+        return None, None
+    index = torch.searchsorted(steps.trials, steps.trial)
+    hits = torch.zeros(len(steps.trials), dtype=torch.float64).index_add_(
+        0, index, (steps.landed_on | steps.swing_only).double())
+    count = torch.zeros(len(steps.trials), dtype=torch.float64).index_add_(
+        0, index, torch.ones(len(index), dtype=torch.float64))
+    _, low, high = ratio_ci(hits, count)
+    return (None, None) if math.isnan(low) else (100.0 * low, 100.0 * high)
 
 
 def _pct(x: torch.Tensor) -> float | None:
@@ -145,9 +165,11 @@ def summarize(steps: Footsteps) -> dict:
     """The table row of one log (percentages in %, distances in m)."""
     n = int(steps.landed_on.numel())
     avoid, rest = steps.avoidance, ~steps.avoidance
+    low, high = c_interval(steps)
     return {
         "footsteps": n,
         "C": _pct(steps.landed_on | steps.swing_only),
+        "C_low": low, "C_high": high,
         "C_touchdown": _pct(steps.landed_on),
         "C_swing": _pct(steps.swing_only),
         "stance_contacts_per_100_footsteps": 100.0 * steps.stance_contacts / n if n else None,
@@ -185,7 +207,7 @@ def benchmark_c(log: Trajectory) -> float | None:
     return 100.0 * hits / steps if steps else None
 
 
-COLUMNS = ("footsteps", "C", "C_touchdown", "C_swing", "stance_contacts_per_100_footsteps",
+COLUMNS = ("footsteps", "C", "C_low", "C_high", "C_touchdown", "C_swing", "stance_contacts_per_100_footsteps",
            "avoidance_footsteps", "target_within_touch", "target_clearance_median", "target_clearance_p10",
            "error_median_avoidance", "error_p90_avoidance", "error_median_rest", "error_p90_rest",
            "C_avoidance", "C_rest", *(f"C_swing_{label}" for label in HEIGHT_LABELS), "C_swing_unlocated",
