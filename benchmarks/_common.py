@@ -38,6 +38,15 @@ def stepping_action(step: int, n: int, amplitude: float = 0.6, frequency: float 
     return a.reshape(n, 12)
 
 
+def step_open_loop(env, td, n: int, steps: int, start: int = 0):
+    """Step ``env`` (``n`` envs) ``steps`` times with :func:`stepping_action` from step ``start``;
+    returns the last root tensordict."""
+    for i in range(start, start + steps):
+        td["action"] = stepping_action(i, n)
+        td = env.step_mdp(env.step(td))
+    return td
+
+
 def interleaved(fn_a, fn_b, rounds: int, steps: int) -> tuple[float, float]:
     """Median seconds per call of ``fn_a`` and ``fn_b``, timed in alternating blocks so that a
     background load hits both alike."""

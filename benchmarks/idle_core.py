@@ -41,7 +41,7 @@ from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
-from _common import machine, stepping_action
+from _common import machine, step_open_loop
 from train_throughput import _time
 
 from semloco.envs import Go2Env
@@ -52,22 +52,15 @@ from semloco.rl.ppo import PPOTrainer
 from semloco.rl.task import make_env
 
 
-def _steps(env, td, n: int, steps: int, start: int = 0):
-    for i in range(start, start + steps):
-        td["action"] = stepping_action(i, n)
-        td = env.step_mdp(env.step(td))
-    return td
-
-
 def bare_cpu(task, steps: int) -> None:
     n = task.env.num_envs
     print(f"\n0. bare env, ms per step of {n} envs")
     print(f"{'MuJoCo threads':<48} {'CPU':>7} {'wall':>7}")
     for nthread in (1, 2):
         env = Go2Env(replace(task.env, nthread=nthread))
-        td = _steps(env, env.reset(), n, 10)
+        td = step_open_loop(env, env.reset(), n, 10)
         cpu, wall = time.process_time(), time.perf_counter()
-        _steps(env, td, n, steps, 10)
+        step_open_loop(env, td, n, steps, 10)
         cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
         env.close()
         print(f"{nthread:<48} {1e3 * cpu / steps:>7.2f} {1e3 * wall / steps:>7.2f}")
@@ -81,9 +74,9 @@ def env_halves(task, steps: int) -> None:
                                 env=replace(task.env, num_envs=num, nthread=nthread, seed=task.env.seed + offset)))
 
     env = make(n, 2)
-    td = _steps(env, env.reset(), n, 10)
+    td = step_open_loop(env, env.reset(), n, 10)
     t = time.perf_counter()
-    _steps(env, td, n, steps, 10)
+    step_open_loop(env, td, n, steps, 10)
     one = (time.perf_counter() - t) / steps
     env.close()
     print(f"\n1. env halves in two threads (ms per step of all {n} envs, wall clock)")
@@ -91,16 +84,16 @@ def env_halves(task, steps: int) -> None:
     half = n // 2
     for nthread in (1, 2):
         envs = [make(half, nthread, offset) for offset in (0, 1000)]
-        tds = [_steps(e, e.reset(), half, 10) for e in envs]
+        tds = [step_open_loop(e, e.reset(), half, 10) for e in envs]
         pool = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,))
 
         def step_second(i):
-            tds[1] = _steps(envs[1], tds[1], half, 1, i)
+            tds[1] = step_open_loop(envs[1], tds[1], half, 1, i)
 
         t = time.perf_counter()
         for i in range(10, 10 + steps):
             other = pool.submit(step_second, i)
-            tds[0] = _steps(envs[0], tds[0], half, 1, i)
+            tds[0] = step_open_loop(envs[0], tds[0], half, 1, i)
             other.result()
         two = (time.perf_counter() - t) / steps
         pool.shutdown()

@@ -27,7 +27,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs import Transform
 
-from _common import stepping_action
+from _common import step_open_loop, stepping_action
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.task import make_env
 
@@ -48,16 +48,11 @@ def main():
     task = replace(task, env=replace(task.env, nthread=a.nthread))
     env = make_env(task)
     n = task.env.num_envs
-    td = env.reset()
-    for i in range(10):
-        td["action"] = stepping_action(i, n)
-        td = env.step_mdp(env.step(td))
+    td = step_open_loop(env, env.reset(), n, 10)
     prof = cProfile.Profile()
     t = time.process_time()
     prof.enable()
-    for i in range(a.steps):
-        td["action"] = stepping_action(i, n)
-        td = env.step_mdp(env.step(td))
+    td = step_open_loop(env, td, n, a.steps)
     prof.disable()
     total = (time.process_time() - t) / a.steps * 1e3
     ops = count_operations(env, td, a.steps) if a.ops else None
