@@ -9,8 +9,9 @@ For every (policy, density) log, the footsteps are those of the benchmark's C
 
 * **where it collided**: *touchdown* (the foot touched an obstacle on the step it landed),
   *swing* (it touched one on the way, not where it landed), or not at all; C is their sum.
-  Contacts that begin while a foot stands (a stance foot sliding or kicked into an obstacle) are
-  counted beside, per footstep, as *stance*; C does not count them;
+  Contacts that begin while a foot stands (a stance foot sliding or kicked into an obstacle), or
+  in a lift-off too short to be a footstep that goes on as stance (a foot hopping onto a box),
+  are counted beside, per footstep, as *stance*; C does not count them;
 * **the planned target at touchdown**: its clearance (horizontal distance from the foot centre to
   the nearest box footprint) and whether the planner had moved it ≥ ``--avoid`` (2 cm) from its
   Raibert point (an *avoidance* footstep);

@@ -139,6 +139,21 @@ def test_a_swing_that_never_leaves_a_virtual_box_lands_in_it_again_and_collides(
     torch.testing.assert_close(ev.harm[:, 0, 0].sum(), torch.tensor(0.6))
 
 
+def test_a_touch_in_a_lift_off_too_short_to_be_a_footstep_is_a_stance_contact():
+    #        t: 0  1  2  3  4  5  6
+    floor = [1, 1, 0, 0, 0, 0, 0]
+    touch = [0, 0, 0, 1, 1, 1, 1]          # rigid: lifts for one step onto a box and stands on it
+    ev = _foot0(floor, touch, rigid=True)
+    assert ev.touchdown.sum() == 0 and ev.colliding.sum() == 0
+    assert ev.stance_contact[:, 0, 0].nonzero().flatten().tolist() == [4]
+    # Virtual: touches the box in the air, lands on the floor for one step, then stands in it.
+    ev = _foot0([1, 1, 0, 1, 1, 1], [0, 0, 1, 1, 1, 1])
+    assert ev.touchdown.sum() == 0 and ev.stance_contact[:, 0, 0].nonzero().flatten().tolist() == [4]
+    # A contact that begins while standing is one stance contact, however long it lasts.
+    ev = _foot0([1, 1, 1, 1, 1], [0, 0, 1, 1, 1], rigid=True)
+    assert ev.stance_contact[:, 0, 0].nonzero().flatten().tolist() == [2]
+
+
 def test_stance_contacts_and_the_first_landing_do_not_count():
     # Standing on a box from the first landing: no footstep, no collision.
     ev = _foot0([0, 0, 0, 1, 1, 1], [0, 0, 0, 1, 1, 1], rigid=True)

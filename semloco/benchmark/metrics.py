@@ -119,8 +119,9 @@ class FootstepEvents:
     """``[..., 4]`` bool: that footstep touched an obstacle on its touchdown step (a subset of
     ``colliding``; the rest of ``colliding`` touched only during the swing)."""
     stance_contact: torch.Tensor
-    """``[..., 4]`` bool: a foot bearing load began touching an obstacle on this step (not a
-    footstep's touch: C does not count it; a kicked or sliding stance foot)."""
+    """``[..., 4]`` bool: a foot bearing load began touching an obstacle on this step, or stands
+    on after a lift-off too short to be a footstep that touched one (not a footstep's touch: C
+    does not count it; a kicked or sliding stance foot, a foot that hops onto a box)."""
 
 
 _NOT_LANDED = -(1 << 40)
@@ -195,8 +196,10 @@ class FootstepCounter:
         harm = torch.maximum(self.harm, torch.where(new_touch, phi, zero))
         colliding = touchdown & touched
         standing = support & (self.air_steps == 0)          # supported on the step before too
+        # A lift-off too short to be a footstep that goes on as stance hands its touches to the
+        # stance (``self.touched`` is set at a standing step only after such a lift-off).
         events = FootstepEvents(touchdown, colliding, torch.where(colliding, harm, zero),
-                                colliding & obstacle, standing & new_touch)
+                                colliding & obstacle, standing & (new_touch | self.touched))
         # The swing window closes at a touchdown and stays shut through stance (a supported step
         # after a supported step, or the first landing).
         closed = support & (touchdown | (self.air_steps <= 0))
