@@ -5,8 +5,8 @@
 The reward (:class:`semloco.rl.transforms.MultiplicativeReward`) dispatches about 300 small torch
 operations per env step, the kind that compiled code fuses. Its term loop skips the clean-up of a
 term when no value is non-finite (``if bad.any()``), a data-dependent branch that splits a compiled
-graph, so this script times a branchless copy of the loop (the clean-up always runs, as
-``torch.where``) eager and compiled, beside the transform's own eager evaluation, on the context of
+graph, so this script times the same loop with a branchless clean-up (it always runs, as
+``torch.where``; ``MultiplicativeReward._evaluate(..., clean=...)``) eager and compiled, beside the transform's own eager evaluation, on the context of
 one real step (a trot in place after 10 warm-up steps). It prints the compile time, the largest
 difference from the eager reward and the three times per step in alternating blocks (median), with
 the ratios against the transform's own evaluation measured in the same run, and the share of a
@@ -16,6 +16,7 @@ whole task-env step (timed in the same run) that compiling would save.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -23,32 +24,13 @@ import torch
 
 from _common import interleaved, machine, step_open_loop
 from semloco.rl.config import preset
-from semloco.rl.rewards import combine
 from semloco.rl.task import make_env
 from semloco.rl.transforms import MultiplicativeReward
 
 
-def branchless_evaluate(reward: MultiplicativeReward, ctx, n: int):
-    """The reward and its terms as ``MultiplicativeReward._evaluate`` computes them, with the
-    non-finite clean-up applied to every term (returns the per-term non-finite counts too)."""
-    terms, bad_counts = {}, []
-
-    def total(group):
-        acc = torch.zeros(n)
-        for term in group:
-            if term.weight == 0:
-                terms[term.name] = torch.zeros(n)
-                continue
-            value = term.function(*[ctx[i] for i in term.inputs], **term.params)
-            bad = ~torch.isfinite(value)
-            bad_counts.append(bad.sum())
-            terms[term.name] = term.weight * torch.where(bad, torch.zeros_like(value), value)
-            acc = acc + terms[term.name]
-        return acc
-
-    primary, penalty = total(reward.config.primary), total(reward.config.penalties)
-    terms["primary"], terms["penalty"] = primary, penalty
-    return combine(primary, penalty, reward.config.penalty_scale), terms, torch.stack(bad_counts)
+def branchless_clean(name: str, value: torch.Tensor) -> torch.Tensor:
+    """A term's non-finite values replaced by 0 on every call (no branch on the data, no count)."""
+    return torch.where(torch.isfinite(value), value, torch.zeros_like(value))
 
 
 def main():
@@ -85,15 +67,16 @@ def main():
     def context():
         return reward.context(captured["td"], captured["action"], captured["touchdown"])
 
+    branchless_evaluate = functools.partial(own_evaluate, clean=branchless_clean)
     compiled = torch.compile(branchless_evaluate, dynamic=False)
     t = time.perf_counter()
-    out_compiled = compiled(reward, context(), n)[0]
+    out_compiled = compiled(context(), n)[0]
     compile_s = time.perf_counter() - t
     out_eager = own_evaluate(context(), n)[0]
 
     own = lambda: own_evaluate(context(), n)
-    branchless = lambda: branchless_evaluate(reward, context(), n)
-    fused = lambda: compiled(reward, context(), n)
+    branchless = lambda: branchless_evaluate(context(), n)
+    fused = lambda: compiled(context(), n)
     t_own, t_branchless = interleaved(own, branchless, a.rounds, a.calls)
     t_own_2, t_fused = interleaved(own, fused, a.rounds, a.calls)
     t_step, _ = interleaved(env_step, lambda: None, a.rounds, 10)

@@ -246,28 +246,21 @@ class MultiplicativeReward(Transform):
         self._air_steps = torch.where(contact, torch.zeros_like(self._air_steps), self._air_steps + 1)
         return landed.float()
 
-    def _evaluate(self, ctx: "_Context", n: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        terms: dict[str, torch.Tensor] = {}
+    def _clean(self, name: str, value: torch.Tensor) -> torch.Tensor:
+        """``value`` with its non-finite entries replaced by 0, counted in ``nan_counts[name]``."""
+        bad = ~torch.isfinite(value)
+        if bad.any():
+            self.nan_counts[name] += int(bad.sum())
+            value = torch.where(bad, torch.zeros_like(value), value)
+        return value
 
-        def total(group):
-            acc = torch.zeros(n)
-            for term in group:
-                if term.weight == 0:
-                    terms[term.name] = torch.zeros(n)
-                    continue
-                value = term.function(*[ctx[i] for i in term.inputs], **term.params)
-                if value.shape != (n,):
-                    raise ValueError(f"reward term {term.name} returned shape {tuple(value.shape)}, expected ({n},)")
-                bad = ~torch.isfinite(value)
-                if bad.any():
-                    self.nan_counts[term.name] += int(bad.sum())
-                    value = torch.where(bad, torch.zeros_like(value), value)
-                terms[term.name] = term.weight * value
-                acc = acc + terms[term.name]
-            return acc
-
-        primary = total(self.config.primary)
-        penalty = total(self.config.penalties)
+    def _evaluate(self, ctx: "_Context", n: int, clean=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The reward ``[N]`` and every weighted term; ``clean(name, value)`` replaces a term's
+        non-finite values (default :meth:`_clean`)."""
+        clean = clean or self._clean
+        primary, terms = weighted_sum(self.config.primary, ctx, n, clean)
+        penalty, penalty_terms = weighted_sum(self.config.penalties, ctx, n, clean)
+        terms.update(penalty_terms)
         terms["primary"], terms["penalty"] = primary, penalty
         return combine(primary, penalty, self.config.penalty_scale), terms
 
@@ -305,6 +298,23 @@ class MultiplicativeReward(Transform):
             {name: Unbounded(shape=(*s, 1), device=d, dtype=torch.float32) for name in self.term_names},
             shape=s, device=d)
         return observation_spec
+
+
+def weighted_sum(group, ctx, n: int, clean) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Σ w · term over the reward terms ``group`` evaluated on ``ctx``, ``[N]``, and each weighted
+    term; a term of weight 0 is not evaluated (its entry is zeros). ``clean(name, value)`` handles
+    non-finite values."""
+    acc, terms = torch.zeros(n), {}
+    for term in group:
+        if term.weight == 0:
+            terms[term.name] = torch.zeros(n)
+            continue
+        value = term.function(*[ctx[i] for i in term.inputs], **term.params)
+        if value.shape != (n,):
+            raise ValueError(f"reward term {term.name} returned shape {tuple(value.shape)}, expected ({n},)")
+        terms[term.name] = term.weight * clean(term.name, value)
+        acc = acc + terms[term.name]
+    return acc, terms
 
 
 class _Context:
