@@ -13,7 +13,10 @@ from torchrl.envs.utils import check_env_specs
 
 from semloco import keys, robot
 from semloco.envs import EnvConfig, Go2Env
+from semloco.envs.go2_env import _foot_overlaps
+from semloco.perception.transform import TerrainMaps
 from semloco.planning.gait import BehaviourParams
+from semloco.planning.transforms import FootholdPlanner
 from semloco.rl import observation as ob
 from semloco.rl import rewards as R
 from semloco.rl.commands import CommandConfig, DensityConfig, DensityCurriculum, GridCurriculum, VelocityCommand
@@ -211,3 +214,40 @@ def test_an_actor_with_foothold_inputs_reads_them_and_the_chain_writes_them():
     assert loc.shape == (3, 12)
     with pytest.raises(ValueError, match="footholds"):
         actor(*[td[k] for k in actor.in_keys[:-1]])
+
+
+@pytest.mark.parametrize("map_source", ["true", "sensor"])
+def test_a_partial_reset_plans_and_maps_the_reset_envs_as_the_whole_batch_would(map_source):
+    """The maps and the planner compute a partial reset for the reset envs only; their rows must
+    equal a computation over the whole batch, the other envs must keep their last step, and the
+    planner's cache must stay that of the whole batch."""
+    task = _small_task(slim_output=False, map_source=map_source,
+                       env=EnvConfig(num_envs=6, nthread=1, obstacle_mode="virtual", density=12.0))
+    env = make_env(task)
+    planner = next(t for t in env.transform if isinstance(t, FootholdPlanner))
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        td["action"] = 0.3 * torch.randn(6, robot.NUM_JOINTS, generator=g)
+        td = env.step_mdp(env.step(td))
+    before = td.clone()
+    mask = torch.tensor([False, True, False, False, True, False])
+    td["_reset"] = mask[:, None]
+    out = env.reset(td)
+
+    assert not torch.equal(out[keys.BASE_POSE][mask], before[keys.BASE_POSE][mask])  # new episodes
+    for key in (keys.MAPS_TRUE, keys.MAPS, keys.FOOT_TARGET_WORLD, keys.FOOT_TARGET_SAFE, keys.BASE_POSE,
+                keys.FOOT_OBSTACLE_CONTACT):
+        assert torch.equal(out[key][~mask], before[key][~mask]), key
+    whole = TerrainMaps("true").forward(out.clone())[keys.MAPS_TRUE]
+    assert torch.equal(out[keys.MAPS_TRUE][mask], whole[mask])
+    assert torch.equal(out[keys.FOOT_OBSTACLE_CONTACT][mask],
+                       _foot_overlaps(out[keys.FOOT_POS], env.base_env.obstacles)[mask])
+    world, safe, _ = FootholdPlanner(task.planner).plan(out)
+    assert torch.equal(out[keys.FOOT_TARGET_WORLD][mask], world[mask])
+    assert torch.equal(out[keys.FOOT_TARGET_SAFE][mask], safe[mask])
+    # One step on: the planner's cached vetoes give what a planner without a cache plans.
+    out["action"] = torch.zeros(6, robot.NUM_JOINTS)
+    nxt = env.step(out)["next"]
+    for got, want in zip(planner.plan(nxt), FootholdPlanner(task.planner).plan(nxt)):
+        assert torch.equal(got, want)

@@ -348,7 +348,8 @@ class Go2Env(EnvBase):
         self._last_contacts = {name: None if v is None else  # virtual foot contacts: from the geometry
                                v.masked_fill(mask.reshape(n, *[1] * (v.dim() - 1)), False)
                                for name, v in self._last_contacts.items()}
-        return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool))
+        return self._observe(contacts=self._last_contacts, done=torch.zeros(n, dtype=torch.bool),
+                             rows=None if mask.all() else mask)
 
     def _reset_envs(self, mask: torch.Tensor, ids: torch.Tensor) -> None:
         cfg, g, m = self.config, self._gen, len(ids)
@@ -690,11 +691,13 @@ class Go2Env(EnvBase):
         return {keys.FOOT_OBSTACLE_CONTACT: foot_obstacle, keys.BODY_CONTACT: body}
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, contacts: dict, done: torch.Tensor | None = None, failed: torch.Tensor | None = None
-                 ) -> TensorDict:
+    def _observe(self, contacts: dict, done: torch.Tensor | None = None, failed: torch.Tensor | None = None,
+                 rows: torch.Tensor | None = None) -> TensorDict:
         """The output TensorDict. ``done`` given (a reset): those flags and no reward; otherwise
         the step's terminations (and ``failed``, envs whose simulation diverged), truncations and
-        the env's zero reward."""
+        the env's zero reward. ``rows [N]`` (bool; a partial reset): the envs whose output counts.
+        The foot-box overlap test of virtual obstacles then runs for those only, the other rows
+        read no overlap (TorchRL keeps those envs' last step over a reset's rows)."""
         cfg, n, sim = self.config, self.num_envs, self.sim
         qpos = torch.from_numpy(sim.qpos())
         qvel = torch.from_numpy(sim.qvel())
@@ -706,7 +709,10 @@ class Go2Env(EnvBase):
         foot_pos = sens[:, sim.sensors.foot_pos].float().reshape(n, 4, 3)
         o = self.obstacles
         foot_obstacle = contacts[keys.FOOT_OBSTACLE_CONTACT]
-        if foot_obstacle is None:
+        if foot_obstacle is None and rows is not None:
+            foot_obstacle = torch.zeros(foot_pos.shape[:2], dtype=torch.bool)
+            foot_obstacle[rows] = _foot_overlaps(foot_pos[rows], o.index_envs(rows))
+        elif foot_obstacle is None:
             foot_obstacle = _foot_overlaps(foot_pos, o)
         body_contact = contacts[keys.BODY_CONTACT]
         out = {

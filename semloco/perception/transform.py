@@ -95,17 +95,20 @@ class TerrainMaps(Transform):
         self._segmenter: SimulatedSegmenter | None = None
 
     # ------------------------------------------------------------------ ground truth
-    def _ground_truth(self, td: TensorDictBase) -> tuple[MapLayers, torch.Tensor]:
-        pose = td.get(keys.BASE_POSE)
+    def _ground_truth(self, td: TensorDictBase, ids: torch.Tensor | None = None
+                      ) -> tuple[MapLayers, torch.Tensor]:
+        """The ground-truth layers and maps ``[N, 2, X, Y]``; with ``ids`` (env indices), of those
+        envs only, ``[M, …]``."""
         k = td.get(keys.OBSTACLE_VALID).shape[-1]
-        label = td.get(keys.OBSTACLE_LABEL).reshape(-1, k) if self.source == "sensor" else None
+        rows = (lambda x: x) if ids is None else (lambda x: x.index_select(0, ids))
+        get = lambda key, *shape: rows(td.get(key).reshape(-1, *shape))
         layers = sample_map_layers(
-            pose.reshape(-1, 3),
-            td.get(keys.OBSTACLE_AABB).reshape(-1, k, 4),
-            td.get(keys.OBSTACLE_HEIGHT).reshape(-1, k),
-            td.get(keys.OBSTACLE_COST).reshape(-1, k),
-            td.get(keys.OBSTACLE_VALID).reshape(-1, k),
-            label,
+            get(keys.BASE_POSE, 3),
+            get(keys.OBSTACLE_AABB, k, 4),
+            get(keys.OBSTACLE_HEIGHT, k),
+            get(keys.OBSTACLE_COST, k),
+            get(keys.OBSTACLE_VALID, k),
+            get(keys.OBSTACLE_LABEL, k) if self.source == "sensor" else None,
             self.grid,
         )
         return layers, torch.stack([layers.height, layers.cost], dim=1)
@@ -160,15 +163,16 @@ class TerrainMaps(Transform):
         return True
 
     def _capture(self, td: TensorDictBase, layers: MapLayers, ids: torch.Tensor) -> torch.Tensor:
-        """One perception frame ``[M, 2, X, Y]`` for the envs ``ids``, fused into their grids."""
+        """One perception frame ``[M, 2, X, Y]`` for the envs ``ids``, fused into their grids;
+        ``layers`` holds the ground truth of those envs only."""
         cfg = self.sensor
         k = td.get(keys.OBSTACLE_VALID).shape[-1]
         pose = td.get(keys.BASE_POSE).reshape(-1, 3).index_select(0, ids)
         m = pose.shape[0]
-        elevation, _ = noisy_elevation(layers.height.index_select(0, ids), cfg, self._generator)
+        elevation, _ = noisy_elevation(layers.height, cfg, self._generator)
 
         if cfg.points_per_cell == 1:
-            labels = layers.label.index_select(0, ids)
+            labels = layers.label
         else:  # the class under every sub-cell point
             pick = lambda key, *shape: td.get(key).reshape(-1, k, *shape).index_select(0, ids)
             labels = sample_map_layers(
@@ -200,23 +204,31 @@ class TerrainMaps(Transform):
         return self._frames[slot, envs], self._frame_poses[slot, envs]
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        layers, maps_true = self._ground_truth(tensordict_reset)
+        pose = tensordict_reset.get(keys.BASE_POSE)
+        n = pose.reshape(-1, 3).shape[0]
+        fresh = self.source == "sensor" and self._ensure_state(n, pose.dtype, pose.device)
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        ids = None if fresh or reset is None else reset.reshape(n, -1).any(-1).nonzero().squeeze(1)
+        # A partial reset rasterises the reset envs only: the env keeps the other envs' last step
+        # and drops those rows of a reset's output (zeros here), and training resets a few envs at
+        # a time.
+        if ids is None:
+            layers, maps_true = self._ground_truth(tensordict_reset)
+        else:
+            maps_true = pose.new_zeros((n, 2) + self.grid.shape)
+            if ids.numel():
+                layers, maps_true[ids] = self._ground_truth(tensordict_reset, ids)
         if self.source == "true":
             return self._write(tensordict_reset, maps_true, maps_true)
-        n = maps_true.shape[0]
-        fresh = self._ensure_state(n, maps_true.dtype, maps_true.device)
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        if fresh or reset is None:
+        if ids is None:
             ids = torch.arange(n, device=maps_true.device)
-        else:
-            ids = reset.reshape(n, -1).any(-1).nonzero().squeeze(1)
         if ids.numel() > 0:
             self._counter[ids] = 0
             self._fusion.reset(ids)
             frame = self._capture(tensordict_reset, layers, ids)
             self._frames[:, ids] = frame.unsqueeze(0).to(self._frames.dtype)
-            pose = tensordict_reset.get(keys.BASE_POSE).reshape(-1, 3).index_select(0, ids)
-            self._frame_poses[:, ids] = pose.unsqueeze(0).to(self._frame_poses.dtype)
+            self._frame_poses[:, ids] = pose.reshape(-1, 3).index_select(0, ids).unsqueeze(0).to(
+                self._frame_poses.dtype)
         maps, map_pose = self._shown()
         return self._write(tensordict_reset, maps, maps_true, map_pose)
 
@@ -234,7 +246,8 @@ class TerrainMaps(Transform):
         held_pose = self._frame_poses[previous, envs]
         ids = (self._counter % self.sensor.update_period == 0).nonzero().squeeze(1)
         if ids.numel() > 0:
-            held[ids] = self._capture(next_tensordict, layers, ids).to(held.dtype)
+            rows = MapLayers(*(None if x is None else x.index_select(0, ids) for x in layers))
+            held[ids] = self._capture(next_tensordict, rows, ids).to(held.dtype)
             pose = next_tensordict.get(keys.BASE_POSE).reshape(-1, 3).index_select(0, ids)
             held_pose[ids] = pose.to(held_pose.dtype)
         now = self._counter % ring

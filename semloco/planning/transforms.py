@@ -322,11 +322,13 @@ class FootholdPlanner(Transform):
         self.register_buffer("_was_swing", None)      # [*batch, 4]
 
     # -- planning
-    def plan(self, tensordict: TensorDictBase, liftoff_xy: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def plan(self, tensordict: TensorDictBase, liftoff_xy: torch.Tensor | None = None,
+             rows: tuple[torch.Tensor, ...] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Fresh world targets ``[*batch, 4, 2]``, safe flags ``[*batch, 4]`` and the world Raibert
         points ``[*batch, 4, 2]`` searched around, for every foot. ``liftoff_xy [*batch, 4, 2]``
-        (world) is where each foot's swing starts, for the swing veto; default where the feet are."""
+        (world) is where each foot's swing starts, for the swing veto; default where the feet are.
+        ``rows`` (an index of the env batch, as ``mask.nonzero(as_tuple=True)`` gives) plans only
+        those envs: ``tensordict`` then holds just their rows, ``[M]``, and so do the results."""
         cfg = self.config
         base_pose = _get(tensordict, keys.BASE_POSE)
         command = _get(tensordict, keys.COMMAND).to(base_pose.dtype)
@@ -339,7 +341,7 @@ class FootholdPlanner(Transform):
         else:
             horizon = torch.zeros(raibert.shape[:-1], dtype=base_pose.dtype, device=base_pose.device)
         touchdown = predict_base_pose(base_pose[..., None, :], command[..., None, :], horizon)
-        vetoed = self._reach_vetoes(raibert, command, tensordict.get(keys.BEHAVIOUR).to(base_pose.dtype), b)
+        vetoed = self._reach_vetoes(raibert, command, tensordict.get(keys.BEHAVIOUR).to(base_pose.dtype), b, rows)
         if cfg.source == "boxes":
             swing = None
             if cfg.step_height is not None and keys.FOOT_POS in tensordict.keys():
@@ -370,31 +372,48 @@ class FootholdPlanner(Transform):
         raibert_map = relative[..., :2] + rotate_2d(raibert, relative[..., 2])
         return heading_to_world(in_map_frame, map_pose), result.safe, heading_to_world(raibert_map, map_pose)
 
-    def _reach_vetoes(self, raibert, command, behaviour, b) -> torch.Tensor | None:
+    def _reach_vetoes(self, raibert, command, behaviour, b, rows=None) -> torch.Tensor | None:
         """The search's reachability veto, recomputed only for the envs whose command or gait
         (behaviour without the foot clocks) changed since the last call: it depends on nothing
         else, and commands change once per command period while the veto is the costliest part
-        of a planner step."""
+        of a planner step. With ``rows``, the arguments hold those envs only, and so does the
+        result; the cache of the whole batch keeps the other envs' entries."""
         if not self.config.reach_veto:
             return None
         gait = torch.cat([behaviour[..., :FOOT_CLOCKS_SLICE.start], behaviour[..., FOOT_CLOCKS_SLICE.stop:]], -1)
         key = torch.cat([command, gait], -1)
-        cached = self._veto_key is not None and self._veto_key.shape == key.shape
-        changed = ~(key == self._veto_key).all(-1) if cached else torch.ones(key.shape[:-1], dtype=torch.bool,
-                                                                           device=key.device)
+        if rows is None:
+            cached = self._veto_key is not None and self._veto_key.shape == key.shape
+            old_key = self._veto_key if cached else None
+        else:
+            cached = (self._veto_key is not None and self._veto_key.dim() == len(rows) + 1
+                      and self._veto_key.shape[-1] == key.shape[-1])
+            old_key = self._veto_key[rows] if cached else None
+        changed = ~(key == old_key).all(-1) if cached else torch.ones(key.shape[:-1], dtype=torch.bool,
+                                                                      device=key.device)
         if cached and not changed.any():
-            return self._veto
-        rows = changed.nonzero(as_tuple=True)
-        reach = self.config.reach_check(b.base_height[rows], command[rows], (b.duty / b.frequency)[rows])
-        fresh = reach_vetoes(raibert[rows], reach, grid_size=self.config.grid_size,
+            return self._veto if rows is None else self._veto[rows]
+        fresh_rows = changed.nonzero(as_tuple=True)
+        reach = self.config.reach_check(b.base_height[fresh_rows], command[fresh_rows],
+                                        (b.duty / b.frequency)[fresh_rows])
+        fresh = reach_vetoes(raibert[fresh_rows], reach, grid_size=self.config.grid_size,
                              resolution=self.config.resolution)
+        if rows is not None and not cached:  # no cache of the whole batch to keep: these rows only
+            return fresh.reshape(*key.shape[:-1], NUM_LEGS, fresh.shape[-1])
         if not cached:
             self._veto = torch.zeros(*key.shape[:-1], NUM_LEGS, fresh.shape[-1], dtype=torch.bool,
                                      device=key.device)
-        self._veto = self._veto.clone()
-        self._veto[rows] = fresh
-        self._veto_key = key.clone()
-        return self._veto
+        if rows is None:
+            self._veto = self._veto.clone()
+            self._veto[fresh_rows] = fresh
+            self._veto_key = key.clone()
+            return self._veto
+        veto = self._veto[rows]  # advanced indexing: a copy
+        veto[fresh_rows] = fresh
+        self._veto, self._veto_key = self._veto.clone(), self._veto_key.clone()
+        self._veto[rows] = veto
+        self._veto_key[rows] = key
+        return veto
 
     def _write(self, tensordict: TensorDictBase, world: torch.Tensor, safe: torch.Tensor,
                raibert: torch.Tensor):
@@ -415,22 +434,35 @@ class FootholdPlanner(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        world, safe, raibert = self.plan(tensordict_reset)
-        mask = _reset_mask(tensordict, batch, world.device)
+        mask = _reset_mask(tensordict, batch, tensordict_reset.device)
         feet = tensordict_reset.get(keys.FOOT_POS, None)
         if self._target_world is None or self._target_world.shape[:-2] != batch:
+            world, safe, raibert = self.plan(tensordict_reset)
             self._target_world, self._safe, self._raibert_world = world, safe, raibert
             self._liftoff = None if feet is None else feet[..., :2].clone()
             self._was_swing = _get(tensordict_reset, keys.FOOT_SWING).clone()
         else:
+            # Only the reset envs are planned: the other rows of a reset's output are dropped (the
+            # env keeps their last step), and a partial reset of a few envs is frequent in training.
+            rows = mask.nonzero(as_tuple=True)
+            if rows[0].numel():
+                needed = [k for k in self._plan_keys() if k in tensordict_reset.keys()]
+                world, safe, raibert = self.plan(tensordict_reset.select(*needed)[rows], rows=rows)
+                self._target_world, self._safe, self._raibert_world = (
+                    self._target_world.clone(), self._safe.clone(), self._raibert_world.clone())
+                self._target_world[rows], self._safe[rows], self._raibert_world[rows] = world, safe, raibert
             if feet is not None and self._liftoff is not None:
                 self._liftoff = torch.where(mask[..., None, None], feet[..., :2], self._liftoff)
             self._was_swing = torch.where(mask[..., None], _get(tensordict_reset, keys.FOOT_SWING),
                                           self._was_swing)
-            self._target_world = torch.where(mask[..., None, None], world, self._target_world)
-            self._safe = torch.where(mask[..., None], safe, self._safe)
-            self._raibert_world = torch.where(mask[..., None, None], raibert, self._raibert_world)
         return self._write(tensordict_reset, self._target_world, self._safe, self._raibert_world)
+
+    def _plan_keys(self) -> list:
+        """Every key :meth:`plan` may read."""
+        extra = [keys.FOOT_POS, keys.OBSTACLE_HEIGHT]
+        if self.config.map_pose_key is not None:
+            extra.append(self.config.map_pose_key)
+        return list(self.in_keys) + extra
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._target_world is None:
