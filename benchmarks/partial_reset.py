@@ -1,6 +1,7 @@
 """What a partial reset costs in the task env, against one env step of the same run.
 
     python benchmarks/partial_reset.py                 # cpu preset, stage 1 chain, N = 256
+    python benchmarks/partial_reset.py --stage 1       # stage 2: movable obstacles
     python benchmarks/partial_reset.py --rounds 20 --set num_envs=512
 
 TorchRL's collector resets the envs that are done after every step in which any is, with one
@@ -28,6 +29,7 @@ from semloco.rl.task import make_env
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
+    p.add_argument("--stage", type=int, default=0, help="0: stage 1 (virtual obstacles), 1: stage 2")
     p.add_argument("--rounds", type=int, default=12)
     p.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
     p.add_argument("--set", dest="overrides", action="append", default=[])
@@ -36,7 +38,7 @@ def main():
         raise SystemExit("--rounds must be >= 1")
     torch.set_num_threads(1)
     cfg = apply_overrides(preset(a.preset), a.overrides)
-    task = cfg.stage_task(0)
+    task = cfg.stage_task(a.stage)
     task = replace(task, env=replace(task.env, nthread=a.nthread))
     n = task.env.num_envs
     env = make_env(task)
@@ -62,7 +64,7 @@ def main():
     median = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
     step = median(times["step"])
     print(f"machine: {machine()}")
-    print(f"preset {a.preset}, stage {cfg.stages[0].name}, N = {n}, MuJoCo threads {a.nthread}, "
+    print(f"preset {a.preset}, stage {cfg.stages[a.stage].name} ({task.env.obstacle_mode}), N = {n}, MuJoCo threads {a.nthread}, "
           f"{a.rounds} rounds (CPU ms, median)")
     for name, xs in times.items():
         print(f"{name:<22} {median(xs) * 1e3:8.1f} ms {median(xs) / step:6.2f} × step")

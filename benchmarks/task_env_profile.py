@@ -1,6 +1,7 @@
-"""Where a task-env step spends its time: cProfile of the cpu preset's stage-1 env, every transform.
+"""Where a task-env step spends its time: cProfile of the cpu preset's env, every transform.
 
-    python benchmarks/task_env_profile.py                 # N = 256, MuJoCo on one thread, 30 steps
+    python benchmarks/task_env_profile.py                 # stage 1, N = 256, MuJoCo on one thread, 30 steps
+    python benchmarks/task_env_profile.py --stage 1       # stage 2 (movable obstacles)
     python benchmarks/task_env_profile.py --ops           # also the torch operations per step, by part
 
 Prints the CPU milliseconds per env step (all N envs) of MuJoCo's rollout, the env's own step and
@@ -37,6 +38,7 @@ def main():
     p.add_argument("--preset", default="cpu")
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
+    p.add_argument("--stage", type=int, default=0, help="0: stage 1 (virtual obstacles), 1: stage 2")
     p.add_argument("--ops", action="store_true", help="also count the torch operations per step, by part")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
@@ -44,7 +46,7 @@ def main():
         raise SystemExit("--steps must be >= 1")
     torch.set_num_threads(1)
     cfg = apply_overrides(preset(a.preset), a.overrides)
-    task = cfg.stage_task(0)
+    task = cfg.stage_task(a.stage)
     task = replace(task, env=replace(task.env, nthread=a.nthread))
     env = make_env(task)
     n = task.env.num_envs
@@ -67,7 +69,8 @@ def main():
             rows.append((ms, f"{path.split('semloco/')[-1]}:{line} {name}"))
         elif name == "rollout" and "mujoco" in path:
             rows.append((ms, "MuJoCo rollout"))
-    print(f"preset {a.preset}, N = {n}, MuJoCo threads {a.nthread}: {total:.1f} CPU ms per step (profiled)")
+    print(f"preset {a.preset}, stage {cfg.stages[a.stage].name} ({task.env.obstacle_mode}), N = {n}, "
+          f"MuJoCo threads {a.nthread}: {total:.1f} CPU ms per step (profiled)")
     for ms, label in sorted(rows, reverse=True):
         print(f"{ms:7.2f} ms  {label}")
     if ops is not None:
