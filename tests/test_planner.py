@@ -18,6 +18,8 @@ from semloco.planning import (
     search_footholds,
     search_footholds_on_map,
 )
+from semloco.planning.footholds import search_method
+from semloco.planning.transforms import FootholdPlannerConfig
 
 NOMINAL = nominal_footholds(torch.tensor(0.28), torch.tensor(0.45))   # FL (0.225, 0.14) …
 F, D = torch.tensor(2.0), torch.tensor(0.75)                          # T/2 = d/(2f) = 0.1875 s
@@ -540,3 +542,34 @@ def test_swing_detour_rotates_with_the_scene():
     torch.testing.assert_close(turned, quarter(base))
     # the offset is perpendicular to the swing
     assert abs(float((base * (end - start)).sum())) < 1e-12
+
+
+def test_search_method_is_the_auto_choice_and_a_row_planned_alone_with_it_matches_its_batch():
+    """``search_method`` is what ``method="auto"`` picks (hand-counted candidate × box tests against
+    100 000), and a row searched alone with its batch's method gives the batch's answer, also for
+    dilated box edges placed exactly on candidates, where float rounding may split the methods."""
+    assert search_method(1, 24) == "dense"       # 1 × 4 × 169 × 24 = 16 224 tests
+    assert search_method(6, 24) == "dense"       # 97 344
+    assert search_method(7, 24) == "culled"      # 113 568
+    kw = FootholdPlannerConfig().search_kwargs()
+    dilation = kw["foot_radius"] + kw["margin"]
+    g = torch.Generator().manual_seed(3)
+    n = 256
+    pose = torch.cat([20 * torch.rand(n, 2, generator=g) - 10,
+                      (2 * torch.rand(n, 1, generator=g) - 1) * math.pi], -1)
+    r = 0.2 * (2 * torch.rand(n, 4, 2, generator=g) - 1)
+    # One box per env whose dilated edge runs through one grid candidate of the front-left leg.
+    a, b = torch.randint(-6, 7, (2, n), generator=g).float() * kw["resolution"]
+    leg = heading_to_world((r[:, 0] + torch.stack([a, b], -1))[:, None], pose)[:, 0]
+    box = torch.cat([leg - 0.05, leg + 0.05], -1)
+    side = torch.randint(0, 4, (n,), generator=g)
+    rows = torch.arange(n)
+    box[rows, side] = leg[rows, side % 2] + torch.where(side < 2, dilation, -dilation)
+    boxes = box[:, None].repeat(1, 24, 1)
+    valid = torch.zeros(n, 24, dtype=torch.bool)
+    valid[:, 0] = True
+    whole = search_footholds(r, pose, boxes, valid, **kw)             # auto: culled for 256 envs
+    method = search_method(n, 24)
+    for i in range(n):
+        one = search_footholds(r[i:i + 1], pose[i:i + 1], boxes[i:i + 1], valid[i:i + 1], method=method, **kw)
+        assert torch.equal(one.target[0], whole.target[i]) and torch.equal(one.safe[0], whole.safe[i])

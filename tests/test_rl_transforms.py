@@ -241,13 +241,30 @@ def test_a_partial_reset_plans_and_maps_the_reset_envs_as_the_whole_batch_would(
         assert torch.equal(out[key][~mask], before[key][~mask]), key
     whole = TerrainMaps("true").forward(out.clone())[keys.MAPS_TRUE]
     assert torch.equal(out[keys.MAPS_TRUE][mask], whole[mask])
+    if map_source == "true":
+        assert torch.equal(out[keys.MAPS], out[keys.MAPS_TRUE])
+    else:  # each reset env sees a noisy frame of its own scene, not of the other reset env's
+        truth = out[keys.MAPS_TRUE][mask, 0]
+        seen = out[keys.MAPS][mask, 0]
+        own = (seen - truth).abs().mean((-1, -2))
+        swapped = (seen - truth.flip(0)).abs().mean((-1, -2))
+        assert (own < swapped).all() and (own < 0.03).all()
+    # (a spawn is clear of every box, so these rows hold no overlap: the check guards the shape and rows)
     assert torch.equal(out[keys.FOOT_OBSTACLE_CONTACT][mask],
                        _foot_overlaps(out[keys.FOOT_POS], env.base_env.obstacles)[mask])
     world, safe, _ = FootholdPlanner(task.planner).plan(out)
     assert torch.equal(out[keys.FOOT_TARGET_WORLD][mask], world[mask])
     assert torch.equal(out[keys.FOOT_TARGET_SAFE][mask], safe[mask])
-    # One step on: the planner's cached vetoes give what a planner without a cache plans.
+
+    # One step on: the other envs' held targets are the ones they had before the reset ...
     out["action"] = torch.zeros(6, robot.NUM_JOINTS)
     nxt = env.step(out)["next"]
-    for got, want in zip(planner.plan(nxt), FootholdPlanner(task.planner).plan(nxt)):
+    late = nxt[keys.SWING_PROGRESS] >= task.planner.freeze_progress
+    held = (~nxt[keys.FOOT_SWING] | late) & ~mask[:, None]
+    assert held.any()
+    assert torch.equal(nxt[keys.FOOT_TARGET_WORLD][held], before[keys.FOOT_TARGET_WORLD][held])
+    # ... and the planner's cached vetoes are those a planner without a cache computes.
+    fresh = FootholdPlanner(task.planner)
+    for got, want in zip(planner.plan(nxt), fresh.plan(nxt)):
         assert torch.equal(got, want)
+    assert torch.equal(planner._veto, fresh._veto) and torch.equal(planner._veto_key, fresh._veto_key)

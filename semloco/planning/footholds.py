@@ -503,6 +503,14 @@ def _offsets_to_world(centre, c, s, offsets):
 _DENSE_BELOW = 100_000
 
 
+def search_method(num_envs: int, num_boxes: int, grid_size: int = DEFAULT_GRID_SIZE) -> str:
+    """The method ``search_footholds(method="auto")`` uses for a batch of ``num_envs`` envs with
+    ``num_boxes`` box slots each: ``"dense"`` below :data:`_DENSE_BELOW` candidate × box tests,
+    else ``"culled"``."""
+    tests = num_envs * NUM_LEGS * grid_size**2 * num_boxes
+    return "dense" if tests < _DENSE_BELOW else "culled"
+
+
 def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: torch.Tensor,
                      box_valid: torch.Tensor, *, grid_size: int = DEFAULT_GRID_SIZE,
                      resolution: float = DEFAULT_RESOLUTION,
@@ -544,7 +552,11 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
             ``reach``.
         method: ``"culled"`` tests only the boxes near each leg's grid, one interval per grid
             row (fast for many envs); ``"dense"`` tests every candidate against every box (the
-            reference, and faster for a handful of envs); ``"auto"`` picks by size. All exact.
+            reference, and faster for a handful of envs); ``"auto"`` picks by size
+            (:func:`search_method`). Both are exact in real arithmetic; in float32 they can
+            disagree on a candidate that lies on a dilated box edge to rounding (2 of 2 000
+            random scenes differ by one candidate), so a caller that plans some rows of a batch
+            and wants the whole batch's numbers passes the whole batch's method.
 
     Returns:
         :class:`FootholdSearch` with ``target [..., 4, 2]`` (heading frame of the leg's pose),
@@ -568,8 +580,7 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
     table = _table(grid_size, resolution, w_x_forward, w_x_backward, w_y, w_collision, dtype, device)
     centre, c, s = _grid_world(pose, raibert)
     if method == "auto":
-        tests = raibert.shape[0] * NUM_LEGS * grid_size**2 * flat_boxes.shape[1]
-        method = "dense" if tests < _DENSE_BELOW else "culled"
+        method = search_method(raibert.shape[0], flat_boxes.shape[1], grid_size)
     num_boxes = flat_boxes.shape[1]
     dilation = foot_radius + margin
     if method == "dense":

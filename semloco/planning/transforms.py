@@ -35,6 +35,7 @@ from semloco.planning.footholds import (
     reach_vetoes,
     search_footholds,
     search_footholds_on_map,
+    search_method,
 )
 from semloco.planning.gait import (
     BASE_HEIGHT_INDEX,
@@ -323,12 +324,13 @@ class FootholdPlanner(Transform):
 
     # -- planning
     def plan(self, tensordict: TensorDictBase, liftoff_xy: torch.Tensor | None = None,
-             rows: tuple[torch.Tensor, ...] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+             rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Fresh world targets ``[*batch, 4, 2]``, safe flags ``[*batch, 4]`` and the world Raibert
         points ``[*batch, 4, 2]`` searched around, for every foot. ``liftoff_xy [*batch, 4, 2]``
         (world) is where each foot's swing starts, for the swing veto; default where the feet are.
-        ``rows`` (an index of the env batch, as ``mask.nonzero(as_tuple=True)`` gives) plans only
-        those envs: ``tensordict`` then holds just their rows, ``[M]``, and so do the results."""
+        ``rows [*batch]`` (bool) plans only those envs of the batch, with the numbers the whole
+        batch would give them: ``tensordict`` then holds just their rows, ``[M]``, and so do the
+        results."""
         cfg = self.config
         base_pose = _get(tensordict, keys.BASE_POSE)
         command = _get(tensordict, keys.COMMAND).to(base_pose.dtype)
@@ -348,9 +350,11 @@ class FootholdPlanner(Transform):
                 start = tensordict.get(keys.FOOT_POS)[..., :2] if liftoff_xy is None else liftoff_xy
                 swing = SwingCheck(start.to(base_pose.dtype), _get(tensordict, keys.OBSTACLE_HEIGHT),
                                    cfg.step_height)
-            result = search_footholds(raibert, touchdown, _get(tensordict, keys.OBSTACLE_AABB),
-                                      _get(tensordict, keys.OBSTACLE_VALID), vetoed=vetoed, swing=swing,
-                                      **cfg.search_kwargs())
+            boxes = _get(tensordict, keys.OBSTACLE_AABB)
+            # the whole batch's method: the two can differ by float rounding on a box edge
+            method = "auto" if rows is None else search_method(rows.numel(), boxes.shape[-2], cfg.grid_size)
+            result = search_footholds(raibert, touchdown, boxes, _get(tensordict, keys.OBSTACLE_VALID),
+                                      vetoed=vetoed, swing=swing, method=method, **cfg.search_kwargs())
             world = touchdown[..., :2] + rotate_2d(result.target, touchdown[..., 2])
             return world, result.safe, touchdown[..., :2] + rotate_2d(raibert, touchdown[..., 2])
         maps = _get(tensordict, keys.MAPS).to(base_pose.dtype)
@@ -376,8 +380,8 @@ class FootholdPlanner(Transform):
         """The search's reachability veto, recomputed only for the envs whose command or gait
         (behaviour without the foot clocks) changed since the last call: it depends on nothing
         else, and commands change once per command period while the veto is the costliest part
-        of a planner step. With ``rows``, the arguments hold those envs only, and so does the
-        result; the cache of the whole batch keeps the other envs' entries."""
+        of a planner step. With ``rows`` (bool, ``[*batch]``), the arguments hold those envs only,
+        and so does the result; the cache of the whole batch keeps the other envs' entries."""
         if not self.config.reach_veto:
             return None
         gait = torch.cat([behaviour[..., :FOOT_CLOCKS_SLICE.start], behaviour[..., FOOT_CLOCKS_SLICE.stop:]], -1)
@@ -386,8 +390,7 @@ class FootholdPlanner(Transform):
             cached = self._veto_key is not None and self._veto_key.shape == key.shape
             old_key = self._veto_key if cached else None
         else:
-            cached = (self._veto_key is not None and self._veto_key.dim() == len(rows) + 1
-                      and self._veto_key.shape[-1] == key.shape[-1])
+            cached = self._veto_key is not None and self._veto_key.shape == (*rows.shape, key.shape[-1])
             old_key = self._veto_key[rows] if cached else None
         changed = ~(key == old_key).all(-1) if cached else torch.ones(key.shape[:-1], dtype=torch.bool,
                                                                       device=key.device)
@@ -444,13 +447,12 @@ class FootholdPlanner(Transform):
         else:
             # Only the reset envs are planned: the other rows of a reset's output are dropped (the
             # env keeps their last step), and a partial reset of a few envs is frequent in training.
-            rows = mask.nonzero(as_tuple=True)
-            if rows[0].numel():
+            if mask.any():
                 needed = [k for k in self._plan_keys() if k in tensordict_reset.keys()]
-                world, safe, raibert = self.plan(tensordict_reset.select(*needed)[rows], rows=rows)
+                world, safe, raibert = self.plan(tensordict_reset.select(*needed)[mask], rows=mask)
                 self._target_world, self._safe, self._raibert_world = (
                     self._target_world.clone(), self._safe.clone(), self._raibert_world.clone())
-                self._target_world[rows], self._safe[rows], self._raibert_world[rows] = world, safe, raibert
+                self._target_world[mask], self._safe[mask], self._raibert_world[mask] = world, safe, raibert
             if feet is not None and self._liftoff is not None:
                 self._liftoff = torch.where(mask[..., None, None], feet[..., :2], self._liftoff)
             self._was_swing = torch.where(mask[..., None], _get(tensordict_reset, keys.FOOT_SWING),
