@@ -336,3 +336,21 @@ def test_bad_actions_are_rejected():
     a[1, 3] = float("nan")
     with pytest.raises(ValueError, match="action.*envs \\[1\\]"):
         env.step(td.set("action", a))
+
+
+def test_a_reset_reports_the_torque_of_the_pd_at_its_default_target():
+    """At a reset the joints rest (q̇ = 0) near home, so each actuator pushes KP · (q₀ − q), whatever
+    env the rollout's threads stepped last; the other envs keep their step."""
+    env = make_env(num_envs=4, nthread=2, obstacle_mode="none", init_joint_noise=0.1)
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        td["action"] = torch.randn(4, 12, generator=g)
+        td = env.step_mdp(env.step(td))
+    td["_reset"] = torch.tensor([False, True, False, True])[:, None]
+    out = env.reset(td)
+    q0 = robot.default_joint_pos()
+    expected = (robot.KP * (q0 - out[keys.JOINT_POS])).clamp(-torch.tensor(robot.TORQUE_LIMITS),
+                                                             torch.tensor(robot.TORQUE_LIMITS))
+    torch.testing.assert_close(out[keys.JOINT_TORQUE][[1, 3]], expected[[1, 3]], atol=1e-4, rtol=1e-4)
+    assert torch.equal(out[keys.JOINT_TORQUE][[0, 2]], td[keys.JOINT_TORQUE][[0, 2]])

@@ -384,14 +384,14 @@ class Go2Env(EnvBase):
                     self._slot_geometry(mask)
             self._write_obstacles(ids)
         self._last_recycle_xy[mask] = start_pose[:, :2]
-        self.sim.forward(ids.numpy())
+        self._joint_target[ids.numpy()] = self._default.numpy()
+        self.sim.forward(ids.numpy(), ctrl=self._joint_target[ids.numpy()])
         if self.movable and self.num_dynamic > 0:  # what the feet touch at the start is free already
             self._swap(self.sim._sensor_out, mask)
         self._step_count[mask] = 0
         for counter in (self.dynamic_overflow, self.static_contact_steps, self.physics_failures):
             counter[mask] = 0  # the pool's counters are per episode
         self._prev_action[ids.numpy()] = 0.0
-        self._joint_target[ids.numpy()] = self._default.numpy()
 
     def _reset_track(self, mask: torch.Tensor, ids: torch.Tensor, start_pose: torch.Tensor) -> None:
         cfg = self.config

@@ -258,13 +258,17 @@ class BatchedSim:
             self.state[:, self.dyn_qvel_cols] = np.where(park, 0.0, v)
         return self._state_out, self._sensor_out
 
-    def forward(self, env_ids: np.ndarray) -> None:
+    def forward(self, env_ids: np.ndarray, ctrl: np.ndarray | None = None) -> None:
         """Recompute the sensor data of envs ``env_ids`` for their current state (after a reset),
-        so that every read of the last substep's sensors sees the state it describes."""
+        so that every read of the last substep's sensors sees the state it describes. ``ctrl
+        [len(env_ids), nu]`` is what their actuators are set to (the state holds no controls;
+        default zeros), which the actuator-force sensors read."""
         d = self._datas[0]
-        for i in env_ids:
+        for row, i in enumerate(env_ids):
             m = self.models[i]
             mujoco.mj_setState(m, d, self.state[i], STATE_SPEC)
+            # d last held another env's step (which one depends on the rollout's threads)
+            d.ctrl[:] = 0.0 if ctrl is None else ctrl[row]
             mujoco.mj_forward(m, d)
             self._sensor_out[i, -1] = d.sensordata
 
