@@ -412,3 +412,17 @@ def test_a_stale_batch_is_reweighted_to_the_proximal_policy():
     assert metrics["importance_weight"] == pytest.approx(float(weight.mean()), rel=1e-5)
     with pytest.raises(ValueError, match="max_importance_weight"):
         PPOConfig(max_importance_weight=0.5)
+
+
+def test_worker_tasks_give_each_process_its_envs_and_seeds_the_sensor_noise_included():
+    from semloco.envs import EnvConfig
+    from semloco.perception.noise import SensorConfig
+    from semloco.rl.ppo import worker_tasks
+    from semloco.rl.task import TaskConfig
+
+    task = TaskConfig(env=EnvConfig(num_envs=8, seed=3), sensor=SensorConfig(seed=5), seed=7)
+    parts = worker_tasks(task, 2)
+    assert [p.env.num_envs for p in parts] == [4, 4]
+    assert [p.seed for p in parts] == [7, 1007]
+    assert [p.env.seed for p in parts] == [3, 1003]
+    assert [p.sensor.seed for p in parts] == [5, 1005]  # else every process draws the same map noise

@@ -237,7 +237,10 @@ class BatchedSim:
 
         Returns views of the per-substep states ``[N, decimation, nstate]`` and sensor data
         ``[N, decimation, nsensordata]`` (overwritten by the next call); ``self.state`` becomes the
-        last substep's state.
+        last substep's state. ``mj_step`` evaluates the sensors before it integrates, so substep
+        ``i``'s sensor data describe the state before that substep: the last row lags
+        ``self.state`` by one physics step (positions and velocities; contacts and actuator forces
+        are those acting during the substep).
         """
         self._control[:] = ctrl[:, None, :]
         time_before = self.state[:, 0].copy()
@@ -260,7 +263,7 @@ class BatchedSim:
 
     def forward(self, env_ids: np.ndarray, ctrl: np.ndarray | None = None) -> None:
         """Recompute the sensor data of envs ``env_ids`` for their current state (after a reset),
-        so that every read of the last substep's sensors sees the state it describes. ``ctrl
+        so that the last substep's sensors of a reset env describe its start state. ``ctrl
         [len(env_ids), nu]`` is what their actuators are set to (the state holds no controls;
         default zeros), which the actuator-force sensors read."""
         d = self._datas[0]

@@ -619,15 +619,16 @@ class PPOTrainer:
 
 
 def worker_tasks(task: TaskConfig, workers: int, reserve: int = 0) -> list[TaskConfig]:
-    """``task`` split over ``workers`` processes: N/W envs each, their own seeds, the cores shared
-    (less ``reserve`` cores kept for the learner)."""
+    """``task`` split over ``workers`` processes: N/W envs each, their own seeds (transforms, env
+    and sensor noise), the cores shared (less ``reserve`` cores kept for the learner)."""
     import os
     from dataclasses import replace
 
     n = task.env.num_envs // workers
     threads = max(1, ((os.cpu_count() or 1) - reserve) // workers)
     return [replace(task, seed=task.seed + 1000 * w,
-                    env=replace(task.env, num_envs=n, seed=task.env.seed + 1000 * w, nthread=threads))
+                    env=replace(task.env, num_envs=n, seed=task.env.seed + 1000 * w, nthread=threads),
+                    sensor=replace(task.sensor, seed=task.sensor.seed + 1000 * w))
             for w in range(workers)]
 
 
