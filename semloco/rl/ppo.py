@@ -687,8 +687,9 @@ def _set_buffer(module: torch.nn.Module, dotted: str, value: torch.Tensor) -> No
 def velocity_probe(policy, task: TaskConfig, *, command: float = 0.4, seconds: float = 10.0,
                    num_envs: int = 64, density: float | None = None, seed: int = 12345) -> dict[str, float]:
     """Walk ``num_envs`` fresh envs of ``task`` at a fixed forward command with the policy's mean
-    action for ``seconds``; returns the mean forward speed of the envs still up (after a 1 s
-    start-up, m/s) and the fraction that fell. Noise-free observations, the given density."""
+    action for ``seconds``; returns the mean forward speed of the envs not yet fallen (the step of
+    a fall included; after a 1 s start-up, m/s) and the fraction that fell. Noise-free
+    observations, the given density."""
     from dataclasses import replace
 
     from semloco.rl.commands import CommandConfig, DensityConfig
