@@ -63,3 +63,23 @@ def interleaved(fn_a, fn_b, rounds: int, steps: int) -> tuple[float, float]:
     ta.sort()
     tb.sort()
     return ta[len(ta) // 2], tb[len(tb) // 2]
+
+
+def add_task_env_arguments(parser) -> None:
+    """``--preset``, ``--stage``, ``--nthread`` and ``--set``: which task env a benchmark steps."""
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--stage", type=int, default=0, help="0: stage 1 (virtual obstacles), 1: stage 2")
+    parser.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+
+
+def task_from_arguments(a):
+    """The preset's config (``--set`` applied) and its ``--stage`` task with MuJoCo on ``--nthread``
+    threads, from the arguments of :func:`add_task_env_arguments`."""
+    from dataclasses import replace
+
+    from semloco.rl.config import apply_overrides, preset
+
+    cfg = apply_overrides(preset(a.preset), a.overrides)
+    task = cfg.stage_task(a.stage)
+    return cfg, replace(task, env=replace(task.env, nthread=a.nthread))

@@ -17,29 +17,22 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
 
 import torch
 
-from _common import machine, step_open_loop, stepping_action
-from semloco.rl.config import apply_overrides, preset
+from _common import add_task_env_arguments, machine, step_open_loop, stepping_action, task_from_arguments
 from semloco.rl.task import make_env
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--stage", type=int, default=0, help="0: stage 1 (virtual obstacles), 1: stage 2")
+    add_task_env_arguments(p)
     p.add_argument("--rounds", type=int, default=12)
-    p.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
-    p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.rounds < 1:
         raise SystemExit("--rounds must be >= 1")
     torch.set_num_threads(1)
-    cfg = apply_overrides(preset(a.preset), a.overrides)
-    task = cfg.stage_task(a.stage)
-    task = replace(task, env=replace(task.env, nthread=a.nthread))
+    cfg, task = task_from_arguments(a)
     n = task.env.num_envs
     env = make_env(task)
     td = step_open_loop(env, env.reset(), n, 10)

@@ -22,32 +22,25 @@ import cProfile
 import collections
 import pstats
 import time
-from dataclasses import replace
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs import Transform
 
-from _common import step_open_loop, stepping_action
-from semloco.rl.config import apply_overrides, preset
+from _common import add_task_env_arguments, step_open_loop, stepping_action, task_from_arguments
 from semloco.rl.task import make_env
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu")
+    add_task_env_arguments(p)
     p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--nthread", type=int, default=1, help="MuJoCo rollout threads")
-    p.add_argument("--stage", type=int, default=0, help="0: stage 1 (virtual obstacles), 1: stage 2")
     p.add_argument("--ops", action="store_true", help="also count the torch operations per step, by part")
-    p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.steps < 1:
         raise SystemExit("--steps must be >= 1")
     torch.set_num_threads(1)
-    cfg = apply_overrides(preset(a.preset), a.overrides)
-    task = cfg.stage_task(a.stage)
-    task = replace(task, env=replace(task.env, nthread=a.nthread))
+    cfg, task = task_from_arguments(a)
     env = make_env(task)
     n = task.env.num_envs
     td = step_open_loop(env, env.reset(), n, 10)
