@@ -227,8 +227,8 @@ PARTS = (("collect", "collect (all)"), ("collect/env", "  env steps (all transfo
          ("collect/policy", "  policy forward"), ("collect/collector", "  collector (carrier, stacking, copies)"),
          ("bookkeeping", "episode stats, batch metrics"), ("gae", "GAE (critic passes + recursion)"),
          ("minibatch", "minibatch copies"), ("loss", "loss forward (all networks)"), ("backward", "backward"),
-         ("optimizer", "grad clip + Adam step"), ("normalizers", "normalisers"), ("update", "update (GAE … normalisers)"),
-         ("iteration", "iteration"))
+         ("critic_wait", "wait for the critic's thread"), ("optimizer", "grad clip + Adam step"),
+         ("normalizers", "normalisers"), ("update", "update (GAE … normalisers)"), ("iteration", "iteration"))
 
 
 def profile_iterations(trainers: dict, iterations: int, clock) -> dict[str, dict[str, float]]:
@@ -346,7 +346,8 @@ def run_profile(task, cfg, a) -> None:
     before_ppo = replace(cfg.ppo, epochs=a.before_epochs) if a.before_epochs else cfg.ppo
     # "after": the update in one thread, so that each part's time is its own; "beside": the same
     # with the critic's loss and backward pass in a second thread (ppo.critic_beside_actor), whose
-    # parts overlap (its "loss forward" is the actor's, its "backward" includes the wait).
+    # parts overlap (its "loss forward" and "backward" are the actor's, while the critic's run beside them;
+    # then the wait for the critic's thread).
     trainers = {"before": LegacyTrainer(task, before_ppo, cfg.networks),
                 "after": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=False), cfg.networks),
                 "beside": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=True), cfg.networks)}

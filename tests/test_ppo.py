@@ -286,6 +286,32 @@ def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, mon
         trainer.close()
 
 
+def test_the_wait_for_the_critics_thread_is_timed_as_a_part_of_its_own(one_torch_thread, monkeypatch):
+    """``time/critic_wait``: the update's parts account for a critic that finishes after the actor."""
+    import time
+
+    from semloco.rl.ppo import Stopwatch
+
+    trainer, _ = _tiny_trainer("own")
+    try:
+        data = next(trainer._iterator).copy()
+        trainer._advantage(data)
+        critic_step = trainer._critic_step
+
+        def slow_critic_step(batch):
+            time.sleep(0.1)
+            return critic_step(batch)
+
+        monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
+        watch = Stopwatch()
+        trainer._update(data.reshape(-1), watch)
+        steps = trainer.ppo.epochs * trainer.ppo.minibatches
+        assert watch.seconds["critic_wait"] >= 0.5 * 0.1 * steps
+        assert watch.seconds["backward"] < 0.05 * steps  # the actor's backward, without the sleep
+    finally:
+        trainer.close()
+
+
 @pytest.mark.parametrize("extra", [("networks.critic_map_features=actor",), ("networks.critic_map_features=shared",),
                                    ("ppo.critic_beside_actor=false",)])
 def test_the_critic_stays_in_the_actors_thread_unless_it_has_a_core_and_an_encoder_of_its_own(extra, one_torch_thread):

@@ -468,10 +468,13 @@ class PPOTrainer:
                         with watch("loss"):  # the actor's part; the critic's runs beside it
                             losses = self._actor_loss(batch)
                             total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
-                        with watch("backward"):  # and the wait for the critic's thread
+                        with watch("backward"):
                             total.backward()
-                    finally:
-                        loss_critic = critic.result()  # after an error here too: no gradient written later
+                        with watch("critic_wait"):  # the critic's thread, when it finishes after the actor's
+                            loss_critic = critic.result()
+                    except BaseException:
+                        critic.exception()  # wait for it first: no gradient may be written after the raise
+                        raise
                     losses.set("loss_critic", loss_critic)
                 else:
                     with watch("loss"):
