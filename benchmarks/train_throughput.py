@@ -4,6 +4,7 @@
     python benchmarks/train_throughput.py --networks paper    # the paper's network sizes
     python benchmarks/train_throughput.py --profile           # per-part timings, before / after issue 13
     python benchmarks/train_throughput.py --collectors 1      # in-process vs collector processes, sync vs async
+    python benchmarks/train_throughput.py --plot out.png      # also a figure: an iteration's seconds by layer
 
 Prints, measured in this run on the same machine:
 
@@ -439,7 +440,12 @@ def main():
                    help="also compare in-process, W sync and W async collector processes")
     p.add_argument("--torch-threads", type=int, default=None, help="default: the preset's (cpu: 1)")
     p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--plot", metavar="PNG", default=None,
+                   help="also draw where one training iteration's seconds go, against the bar's budget (0.40 × "
+                        "the bare env's steps/s; 0.25 × with --networks paper)")
     a = p.parse_args()
+    if a.plot and not a.plot.endswith(".png"):
+        raise SystemExit(f"--plot must name a .png file, got {a.plot!r}")
     cfg = apply_overrides(preset(a.preset), [f"num_envs={a.num_envs}"] + a.overrides)
     if a.networks == "paper":
         cfg = replace(cfg, networks=NetworkConfig())
@@ -512,6 +518,11 @@ def main():
     print(f"lag-free bound: {r_free:.0f} steps/s, {r_free / r_ref:.3f} × bare env: collection and update one after "
           f"the other (no lag), with the task env's transforms free (the bare env's time, the policy's and "
           f"collector's, then the update as timed above)")
+    if a.plot:
+        title = (f"{cfg.stages[a.stage].name} stage, N = {n}, {a.networks} networks; {machine().split(',')[0]}")
+        bar = 0.25 if a.networks == "paper" else 0.40  # issue 13's bars
+        plot_iteration(a.plot, batch, r_ref, r_task, r_collect, t_update, r_bound, bar, title)
+        print(f"wrote {a.plot}")
     if a.profile:
         run_profile(task, cfg, a)
     if a.collectors:
@@ -525,6 +536,47 @@ def lag_free_seconds(batch: int, r_bare: float, r_task: float, r_collect: float,
     against ``r_task``), plus the update's ``t_update`` s. A trainer that runs this update after
     each collection trains no faster than ``batch`` over this."""
     return batch / r_bare + max(0.0, batch / r_collect - batch / r_task) + t_update
+
+
+def iteration_parts(batch: int, r_bare: float, r_task: float, r_collect: float,
+                    t_update: float) -> list[tuple[str, float]]:
+    """Seconds of one synchronous training iteration of ``batch`` steps, by layer: the bare env, the
+    transforms (task env against bare env), the policy and collector (collector against task env) and
+    the update. They sum to the training row's seconds per iteration."""
+    return [("bare env (physics, its observation)", batch / r_bare),
+            ("transforms (maps, planner, reward, …)", max(0.0, batch / r_task - batch / r_bare)),
+            ("policy + collector", max(0.0, batch / r_collect - batch / r_task)),
+            ("PPO update", t_update)]
+
+
+def plot_iteration(path: str, batch: int, r_bare: float, r_task: float, r_collect: float, t_update: float,
+                   r_bound: float, bar: float, title: str) -> None:
+    """One horizontal bar of an iteration's seconds by layer (:func:`iteration_parts`), with the
+    seconds that ``bar`` × the bare env's steps/s allows, the lag-free bound and the work bound."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    parts = iteration_parts(batch, r_bare, r_task, r_collect, t_update)
+    fig, ax = plt.subplots(figsize=(9, 2.4))
+    left = 0.0
+    for (label, sec), colour in zip(parts, ("#7f7f7f", "#d62728", "#ff7f0e", "#1f77b4")):
+        ax.barh(0, sec, left=left, color=colour, edgecolor="white", label=f"{label}: {sec:.2f} s")
+        ax.text(left + sec / 2, 0, f"{sec:.2f}", ha="center", va="center", color="white", fontsize=9)
+        left += sec
+    lines = [(batch / (bar * r_bare), f"{bar:.2f} × bare env (the bar)", "k", "-"),
+             (lag_free_seconds(batch, r_bare, r_task, r_collect, t_update), "lag-free bound", "k", "--"),
+             (batch / r_bound, "work bound (all cores)", "k", ":")]
+    for x, label, colour, style in lines:
+        ax.axvline(x, color=colour, linestyle=style, label=f"{label}: {x:.2f} s")
+    ax.set_yticks([])
+    ax.set_xlim(0, max(left, max(x for x, *_ in lines)) * 1.05)
+    ax.set_xlabel(f"seconds per training iteration of {batch} steps "
+                  f"(training {batch / left / r_bare:.2f} × the bare env's steps/s)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=2, fontsize=8, frameon=False)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
 
 
 def update_cpu_time(trainer: PPOTrainer, reps: int) -> float:
