@@ -3,6 +3,7 @@
     python benchmarks/task_env_profile.py                 # stage 1, N = 256, MuJoCo on one thread, 30 steps
     python benchmarks/task_env_profile.py --stage 1       # stage 2 (movable obstacles)
     python benchmarks/task_env_profile.py --ops           # also the torch operations per step, by part
+    python benchmarks/task_env_profile.py --training      # wall clock of each part inside the trainer's collection
 
 Prints the CPU milliseconds per env step (all N envs) of MuJoCo's rollout, the env's own step and
 observation, and each semloco function that takes ≥ 0.5 ms, by cumulative time (a function's
@@ -13,6 +14,12 @@ own overhead to every Python call, so the parts sum to more than an unprofiled s
 step (resets inside it included) and observation, and each transform's hooks. Views and scalar reads
 count too, though they launch no kernel. On tensors of a few hundred numbers an operation costs
 about as much to dispatch as to run, so the count says where fusing kernels could save time.
+
+``--training`` instead times each part, unprofiled, inside the collection of a real trainer (the
+preset's trainer and task, MuJoCo on the preset's threads): the base env's step and resets, each
+transform's step and reset hooks, the rest of TorchRL's env step, the policy, and the collector's
+own work. Wall-clock ms per env step, median over ``--batches`` training iterations after one
+warm-up; the parts sum to the collection.
 """
 
 from __future__ import annotations
@@ -36,11 +43,15 @@ def main():
     add_task_env_arguments(p)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--ops", action="store_true", help="also count the torch operations per step, by part")
+    p.add_argument("--training", action="store_true", help="time each part inside a trainer's collection instead")
+    p.add_argument("--batches", type=int, default=4, help="--training: iterations timed after one warm-up")
     a = p.parse_args()
-    if a.steps < 1:
-        raise SystemExit("--steps must be >= 1")
+    if a.steps < 1 or a.batches < 1:
+        raise SystemExit("--steps and --batches must be >= 1")
     torch.set_num_threads(1)
     cfg, task = task_from_arguments(a)
+    if a.training:
+        return print_training_parts(cfg, a)
     env = make_env(task)
     n = task.env.num_envs
     td = step_open_loop(env, env.reset(), n, 10)
@@ -137,6 +148,66 @@ def count_operations(env, td, steps: int) -> tuple[dict[str, float], list[tuple[
     sizes = [(label, counter.by_size[i] / steps, 1e3 * counter.seconds_by_size[i] / steps)
              for i, label in enumerate(labels)]
     return {part: count / steps for part, count in counter.counts.items()}, sizes
+
+
+
+def print_training_parts(cfg, a) -> None:
+    """Wall-clock ms per env step of each part of a real trainer's collection (``--training``)."""
+    from semloco.rl.ppo import PPOTrainer
+
+    task = cfg.stage_task(a.stage)
+    trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
+    if trainer.env is None:
+        raise SystemExit("--training needs the in-process collector (workers = 1)")
+    env, seconds = trainer.env, collections.Counter()
+
+    def timed(obj, method: str, part: str) -> None:
+        inner = getattr(obj, method)
+
+        def run(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                seconds[part] += time.perf_counter() - t
+        setattr(obj, method, run)  # TorchRL calls these hooks as instance attributes
+
+    timed(env, "step_and_maybe_reset", "env")
+    timed(env.base_env, "_step", "base env: step")
+    timed(env.base_env, "_reset", "base env: resets")
+    for i, t in enumerate(env.transform):
+        timed(t, "_step", f"transform {i}: {type(t).__name__}, step")
+        timed(t, "_reset", f"transform {i}: {type(t).__name__}, resets")
+    start = {}
+
+    def policy_done(*_):
+        seconds["policy"] += time.perf_counter() - start["t"]
+
+    trainer.policy.register_forward_pre_hook(lambda *_: start.update(t=time.perf_counter()))
+    trainer.policy.register_forward_hook(policy_done)
+    rows = []
+    steps = cfg.ppo.steps_per_env
+    for i in range(a.batches + 1):
+        seconds.clear()
+        m = trainer.iteration()
+        if i == 0:
+            continue
+        row = {k: v / steps * 1e3 for k, v in seconds.items()}
+        inner = sum(v for k, v in row.items() if k.startswith(("base env", "transform")))
+        row["TorchRL's env step and resets (the rest)"] = row.pop("env") - inner
+        row["collector (the rest)"] = m["collect_s"] / steps * 1e3 - row["TorchRL's env step and resets (the rest)"] \
+            - inner - row["policy"]
+        rows.append(row)
+    trainer.close()
+    keys_ = list(rows[0])
+    med = {k: sorted(r.get(k, 0.0) for r in rows)[len(rows) // 2] for k in keys_}
+    print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {task.env.num_envs}, MuJoCo threads "
+          f"{task.env.nthread}: wall-clock ms per env step inside the trainer's collection (median of "
+          f"{a.batches} iterations; collection {sum(med.values()):.1f} ms per step)")
+    for k in keys_:
+        print(f"{med[k]:7.2f} ms  {k}")
+    transforms = sum(v for k, v in med.items() if k.startswith("transform"))
+    print(f"{transforms:7.2f} ms  all transforms")
 
 
 if __name__ == "__main__":

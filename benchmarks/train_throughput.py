@@ -11,7 +11,8 @@ Prints, measured in this run on the same machine:
 * bare ``Go2Env`` steps/s (zero-action stepping of the same env config, no transforms);
 * the full task env (all transforms) stepped by hand with a zero policy;
 * the TorchRL collector with the real policy network (what training collects);
-* training: collect + PPO update (epochs × minibatches) of each batch;
+* training: collect + PPO update (epochs × minibatches) of each batch, and its seconds by layer as
+  timed inside the training iterations (base env, transforms, policy, collector, update);
 
 and the ratios of each to the bare env, so the cost of every layer shows. Last, the *work bound*:
 the process CPU seconds of a training iteration (all its threads, MuJoCo's included) spread over
@@ -20,8 +21,8 @@ the machine's cores without a gap: an estimate of the training rate that no sche
 little more or less work, and the machine's speed moves within a run, so it is not a strict bound.
 Then the *lag-free bound*: collection and update one after the other (every batch from the policy
 the last update left, as the presets train), with the task env's transforms made free: the bare
-env's seconds for a batch (its own step and observation), plus what the policy and collector add,
-plus the update as the trainer runs it.
+env's seconds for a batch (its own step and observation), plus the policy's and the collector's
+seconds as timed inside the training iterations, plus the update as the trainer runs it.
 
 ``--profile`` runs the trainer as it was before issue 13 (:class:`LegacyTrainer`, kept here as the
 baseline) and the current one alternately, iteration by iteration, on envs of the same config, and
@@ -199,28 +200,37 @@ class LegacyTrainer(PPOTrainer):
 
 # ---------------------------------------------------------------------- instrumentation
 class CollectTimer:
-    """Seconds spent in the env's steps and the policy's forward passes inside the collector."""
+    """Seconds spent inside the collector in the env's steps (with the resets TorchRL makes after
+    them), in the base env's own ``_step`` and ``_reset`` within those, and in the policy's forward
+    passes."""
 
     def __init__(self, trainer: PPOTrainer, clock):
-        self.env_s = self.policy_s = 0.0
+        self.env_s = self.base_s = self.policy_s = 0.0
         env = trainer.env
-        step = env.step_and_maybe_reset
+        if env is None:
+            raise ValueError("CollectTimer needs the in-process collector (workers = 1)")
 
-        def timed_step(*args, **kwargs):
-            t = clock()
-            try:
-                return step(*args, **kwargs)
-            finally:
-                self.env_s += clock() - t
+        def timed(fn, counter):
+            def run(*args, **kwargs):
+                t = clock()
+                try:
+                    return fn(*args, **kwargs)
+                finally:
+                    setattr(self, counter, getattr(self, counter) + clock() - t)
+            return run
 
-        env.step_and_maybe_reset = timed_step
+        # Instance attributes: TorchRL's TransformedEnv calls self.base_env._step / ._reset.
+        env.step_and_maybe_reset = timed(env.step_and_maybe_reset, "env_s")
+        env.base_env._step = timed(env.base_env._step, "base_s")
+        env.base_env._reset = timed(env.base_env._reset, "base_s")
         self._t = 0.0
         trainer.policy.register_forward_pre_hook(lambda *_: setattr(self, "_t", clock()))
         trainer.policy.register_forward_hook(lambda *_: setattr(self, "policy_s", self.policy_s + clock() - self._t))
 
-    def pop(self) -> tuple[float, float]:
-        out = (self.env_s, self.policy_s)
-        self.env_s = self.policy_s = 0.0
+    def pop(self) -> tuple[float, float, float]:
+        """(env steps, base env within them, policy) seconds since the last call."""
+        out = (self.env_s, self.base_s, self.policy_s)
+        self.env_s = self.base_s = self.policy_s = 0.0
         return out
 
 
@@ -242,7 +252,7 @@ def profile_iterations(trainers: dict, iterations: int, clock) -> dict[str, dict
     for i in range(iterations + 1):
         for name, tr in trainers.items():
             m = tr.iteration()
-            env_s, policy_s = timers[name].pop()
+            env_s, _, policy_s = timers[name].pop()
             if i == 0:  # warm-up (first collection includes start-up)
                 continue
             parts = {k[len("time/"):]: v for k, v in m.items() if k.startswith("time/")}
@@ -485,7 +495,8 @@ def main():
     env.close()
 
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
-    collect, update, work = [], [], []
+    timer = CollectTimer(trainer, time.perf_counter) if trainer.env is not None else None
+    collect, update, work, layers = [], [], [], []
     for i in range(a.iterations + 1):
         cpu = time.process_time()
         m = trainer.iteration()
@@ -493,6 +504,10 @@ def main():
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
             work.append(time.process_time() - cpu)
+            if timer is not None:
+                layers.append(measured_parts(m["collect_s"], *timer.pop(), m["update_s"]))
+        elif timer is not None:
+            timer.pop()  # the first iteration warms up
     update_cpu = update_cpu_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
@@ -514,14 +529,23 @@ def main():
     print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "
           f"cores = {r_bound:.0f} steps/s, {r_bound / r_ref:.2f} × bare env, if every part overlapped "
           f"perfectly (an estimate of the most any schedule of this work could train)")
-    r_free = batch / lag_free_seconds(batch, r_ref, r_task, r_collect, t_update)
-    print(f"lag-free bound: {r_free:.0f} steps/s, {r_free / r_ref:.3f} × bare env: collection and update one after "
-          f"the other (no lag), with the task env's transforms free (the bare env's time, the policy's and "
-          f"collector's, then the update as timed above)")
+    inside = {k: median([row[k] for row in layers]) for k in layers[0]} if layers else {}
+    if inside:
+        print("one training iteration, wall clock s (median of each part), as timed inside it: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in inside.items()))
+        policy_collector_s, source = inside["policy"] + inside["collector"], "as timed inside the iterations"
+    else:  # collector processes: only the rates
+        policy_collector_s, source = max(0.0, batch / r_collect - batch / r_task), "the collector row against the task env's"
+    t_free = lag_free_seconds(batch, r_ref, policy_collector_s, t_update)
+    print(f"lag-free bound: {batch / t_free:.0f} steps/s, {batch / t_free / r_ref:.3f} × bare env: collection and "
+          f"update one after the other (no lag), with the task env's transforms free (the bare env's time, the "
+          f"policy's and collector's, {source}, then the update as timed above)")
     if a.plot:
+        if not inside:
+            raise SystemExit("--plot needs the in-process collector (workers = 1)")
         title = (f"{cfg.stages[a.stage].name} stage, N = {n}, {a.networks} networks; {machine().split(',')[0]}")
         bar = 0.25 if a.networks == "paper" else 0.40  # issue 13's bars
-        plot_iteration(a.plot, batch, r_ref, r_task, r_collect, t_update, r_bound, bar, title)
+        plot_iteration(a.plot, inside, batch, r_ref, t_free, r_bound, bar, title)
         print(f"wrote {a.plot}")
     if a.profile:
         run_profile(task, cfg, a)
@@ -529,50 +553,57 @@ def main():
         run_collectors(task, cfg, a, r_ref)
 
 
-def lag_free_seconds(batch: int, r_bare: float, r_task: float, r_collect: float, t_update: float) -> float:
+def lag_free_seconds(batch: int, r_bare: float, policy_collector_s: float, t_update: float) -> float:
     """Seconds per iteration of a synchronous trainer (each batch collected by the policy that the
     previous update left) whose transforms cost nothing: ``batch`` steps at the bare env's
-    ``r_bare`` steps/s, plus what the collector and policy add to the task env (``r_collect``
-    against ``r_task``), plus the update's ``t_update`` s. A trainer that runs this update after
-    each collection trains no faster than ``batch`` over this."""
-    return batch / r_bare + max(0.0, batch / r_collect - batch / r_task) + t_update
+    ``r_bare`` steps/s, plus the policy's and the collector's seconds per batch, plus the update's
+    ``t_update`` s. A trainer that runs this update after each collection trains no faster than
+    ``batch`` over this. (Until the ninth pass of docs/throughput.md the policy's and collector's
+    part was the collector row's seconds against the task env's; that difference of two rates moved
+    by ±0.2 s between runs, so it is now timed inside the training iterations.)"""
+    return batch / r_bare + policy_collector_s + t_update
 
 
-def iteration_parts(batch: int, r_bare: float, r_task: float, r_collect: float,
-                    t_update: float) -> list[tuple[str, float]]:
-    """Seconds of one synchronous training iteration of ``batch`` steps, by layer: the bare env, the
-    transforms (task env against bare env), the policy and collector (collector against task env) and
-    the update. They sum to the training row's seconds per iteration."""
-    return [("bare env (physics, its observation)", batch / r_bare),
-            ("transforms (maps, planner, reward, …)", max(0.0, batch / r_task - batch / r_bare)),
-            ("policy + collector", max(0.0, batch / r_collect - batch / r_task)),
-            ("PPO update", t_update)]
+def measured_parts(collect_s: float, env_s: float, base_s: float, policy_s: float,
+                   update_s: float) -> dict[str, float]:
+    """One training iteration's wall-clock seconds by layer, from :class:`CollectTimer`'s counts
+    inside its collection: the base env (physics, observation, resets), the transforms (the rest
+    of the env's steps and resets), the policy, the collector's own work, and the update. They sum
+    to the iteration."""
+    return {"base env": base_s, "transforms": env_s - base_s, "policy": policy_s,
+            "collector": collect_s - env_s - policy_s, "update": update_s}
 
 
-def plot_iteration(path: str, batch: int, r_bare: float, r_task: float, r_collect: float, t_update: float,
-                   r_bound: float, bar: float, title: str) -> None:
-    """One horizontal bar of an iteration's seconds by layer (:func:`iteration_parts`), with the
-    seconds that ``bar`` × the bare env's steps/s allows, the lag-free bound and the work bound."""
+_LAYER_LABELS = {"base env": "base env (physics, its observation, resets)",
+                 "transforms": "transforms (maps, planner, reward, …)", "policy": "policy",
+                 "collector": "collector (carrier, stacking)", "update": "PPO update"}
+
+
+def plot_iteration(path: str, parts: dict[str, float], batch: int, r_bare: float, t_free: float, r_bound: float,
+                   bar: float, title: str) -> None:
+    """One horizontal bar of a training iteration's seconds by layer (:func:`measured_parts`), with
+    the seconds that ``bar`` × the bare env's steps/s allows, the lag-free bound and the work bound."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    parts = iteration_parts(batch, r_bare, r_task, r_collect, t_update)
     fig, ax = plt.subplots(figsize=(9, 2.4))
     left = 0.0
-    for (label, sec), colour in zip(parts, ("#7f7f7f", "#d62728", "#ff7f0e", "#1f77b4")):
-        ax.barh(0, sec, left=left, color=colour, edgecolor="white", label=f"{label}: {sec:.2f} s")
-        ax.text(left + sec / 2, 0, f"{sec:.2f}", ha="center", va="center", color="white", fontsize=9)
+    colours = ("#7f7f7f", "#d62728", "#ff7f0e", "#bcbd22", "#1f77b4")
+    for (key, sec), colour in zip(parts.items(), colours):
+        ax.barh(0, sec, left=left, color=colour, edgecolor="white", label=f"{_LAYER_LABELS[key]}: {sec:.2f} s")
+        if sec > 0.08:
+            ax.text(left + sec / 2, 0, f"{sec:.2f}", ha="center", va="center", color="white", fontsize=9)
         left += sec
-    lines = [(batch / (bar * r_bare), f"{bar:.2f} × bare env (the bar)", "k", "-"),
-             (lag_free_seconds(batch, r_bare, r_task, r_collect, t_update), "lag-free bound", "k", "--"),
-             (batch / r_bound, "work bound (all cores)", "k", ":")]
-    for x, label, colour, style in lines:
-        ax.axvline(x, color=colour, linestyle=style, label=f"{label}: {x:.2f} s")
+    lines = [(batch / (bar * r_bare), f"{bar:.2f} × the bare env's steps/s (the bar)", "-"),
+             (t_free, "lag-free bound", "--"),
+             (batch / r_bound, "work bound (all cores)", ":")]
+    for x, label, style in lines:
+        ax.axvline(x, color="k", linestyle=style, label=f"{label}: {x:.2f} s")
     ax.set_yticks([])
     ax.set_xlim(0, max(left, max(x for x, *_ in lines)) * 1.05)
-    ax.set_xlabel(f"seconds per training iteration of {batch} steps "
-                  f"(training {batch / left / r_bare:.2f} × the bare env's steps/s)")
+    ax.set_xlabel(f"seconds per training iteration of {batch} steps (median of each part; "
+                  f"bare env alone: {batch / r_bare:.2f} s)")
     ax.set_title(title, fontsize=9)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=2, fontsize=8, frameon=False)
     fig.savefig(path, dpi=120, bbox_inches="tight")
