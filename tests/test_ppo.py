@@ -263,24 +263,30 @@ def test_the_critic_beside_the_actor_gives_the_sequential_update(one_torch_threa
         par.close()
 
 
-def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, monkeypatch):
-    """No gradient may land after the update has raised: the critic's step is awaited first."""
+def _with_a_slow_critic(trainer, monkeypatch, seconds: float):
+    """A collected batch with its advantages; the critic's step of ``trainer`` sleeps ``seconds`` first."""
     import time
 
+    data = next(trainer._iterator).copy()
+    trainer._advantage(data)
+    critic_step = trainer._critic_step
+
+    def slow_critic_step(batch):
+        time.sleep(seconds)
+        return critic_step(batch)
+
+    monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
+    return data.reshape(-1)
+
+
+def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, monkeypatch):
+    """No gradient may land after the update has raised: the critic's step is awaited first."""
     trainer, _ = _tiny_trainer("own")
     try:
-        data = next(trainer._iterator).copy()
-        trainer._advantage(data)
-        critic_step = trainer._critic_step
-
-        def slow_critic_step(batch):
-            time.sleep(0.3)  # still running when the actor's half fails
-            return critic_step(batch)
-
-        monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
+        flat = _with_a_slow_critic(trainer, monkeypatch, 0.3)  # still running when the actor's half fails
         monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
         with pytest.raises(ZeroDivisionError):
-            trainer._update(data.reshape(-1))
+            trainer._update(flat)
         assert all(p.grad is not None for p in trainer.critic_net.parameters())  # finished before the raise
     finally:
         trainer.close()
@@ -288,23 +294,13 @@ def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, mon
 
 def test_the_wait_for_the_critics_thread_is_timed_as_a_part_of_its_own(one_torch_thread, monkeypatch):
     """``time/critic_wait``: the update's parts account for a critic that finishes after the actor."""
-    import time
-
     from semloco.rl.ppo import Stopwatch
 
     trainer, _ = _tiny_trainer("own")
     try:
-        data = next(trainer._iterator).copy()
-        trainer._advantage(data)
-        critic_step = trainer._critic_step
-
-        def slow_critic_step(batch):
-            time.sleep(0.1)
-            return critic_step(batch)
-
-        monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
+        flat = _with_a_slow_critic(trainer, monkeypatch, 0.1)
         watch = Stopwatch()
-        trainer._update(data.reshape(-1), watch)
+        trainer._update(flat, watch)
         steps = trainer.ppo.epochs * trainer.ppo.minibatches
         assert watch.seconds["critic_wait"] >= 0.5 * 0.1 * steps
         assert watch.seconds["backward"] < 0.05 * steps  # the actor's backward, without the sleep
