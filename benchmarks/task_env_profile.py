@@ -16,7 +16,7 @@ count too, though they launch no kernel. On tensors of a few hundred numbers an 
 about as much to dispatch as to run, so the count says where fusing kernels could save time.
 
 ``--training`` instead times each part, unprofiled, inside the collection of a real trainer (the
-preset's trainer and task, MuJoCo on the preset's threads): the base env's step and resets, each
+preset's trainer and task, MuJoCo and torch on the preset's threads; ``--nthread`` does not apply): the base env's step and resets, each
 transform's step and reset hooks, the rest of TorchRL's env step, the policy, and the collector's
 own work. Wall-clock ms per env step, median over ``--batches`` training iterations after one
 warm-up; the parts sum to the collection.
@@ -44,7 +44,7 @@ def main():
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--ops", action="store_true", help="also count the torch operations per step, by part")
     p.add_argument("--training", action="store_true", help="time each part inside a trainer's collection instead")
-    p.add_argument("--batches", type=int, default=4, help="--training: iterations timed after one warm-up")
+    p.add_argument("--batches", type=int, default=5, help="--training: iterations timed after one warm-up")
     a = p.parse_args()
     if a.steps < 1 or a.batches < 1:
         raise SystemExit("--steps and --batches must be >= 1")
@@ -156,6 +156,8 @@ def print_training_parts(cfg, a) -> None:
     from semloco.rl.ppo import PPOTrainer
 
     task = cfg.stage_task(a.stage)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
     if trainer.env is None:
         raise SystemExit("--training needs the in-process collector (workers = 1)")
@@ -199,7 +201,7 @@ def print_training_parts(cfg, a) -> None:
             - inner - row["policy"]
         rows.append(row)
     trainer.close()
-    keys_ = list(rows[0])
+    keys_ = list(dict.fromkeys(k for row in rows for k in row))  # a reset may first come in a later iteration
     med = {k: sorted(r.get(k, 0.0) for r in rows)[len(rows) // 2] for k in keys_}
     print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {task.env.num_envs}, MuJoCo threads "
           f"{task.env.nthread}: wall-clock ms per env step inside the trainer's collection (median of "

@@ -495,6 +495,9 @@ def main():
     env.close()
 
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
+    if a.plot and trainer.env is None:
+        trainer.close()
+        raise SystemExit("--plot needs the in-process collector (workers = 1)")
     timer = CollectTimer(trainer, time.perf_counter) if trainer.env is not None else None
     collect, update, work, layers = [], [], [], []
     for i in range(a.iterations + 1):
@@ -541,8 +544,6 @@ def main():
           f"update one after the other (no lag), with the task env's transforms free (the bare env's time, the "
           f"policy's and collector's, {source}, then the update as timed above)")
     if a.plot:
-        if not inside:
-            raise SystemExit("--plot needs the in-process collector (workers = 1)")
         title = (f"{cfg.stages[a.stage].name} stage, N = {n}, {a.networks} networks; {machine().split(',')[0]}")
         bar = 0.25 if a.networks == "paper" else 0.40  # issue 13's bars
         plot_iteration(a.plot, inside, batch, r_ref, t_free, r_bound, bar, title)
@@ -568,14 +569,14 @@ def measured_parts(collect_s: float, env_s: float, base_s: float, policy_s: floa
                    update_s: float) -> dict[str, float]:
     """One training iteration's wall-clock seconds by layer, from :class:`CollectTimer`'s counts
     inside its collection: the base env (physics, observation, resets), the transforms (the rest
-    of the env's steps and resets), the policy, the collector's own work, and the update. They sum
-    to the iteration."""
+    of the env's steps and resets, TorchRL's own env-step work included), the policy, the
+    collector's own work, and the update. They sum to the iteration but for its episode bookkeeping."""
     return {"base env": base_s, "transforms": env_s - base_s, "policy": policy_s,
             "collector": collect_s - env_s - policy_s, "update": update_s}
 
 
 _LAYER_LABELS = {"base env": "base env (physics, its observation, resets)",
-                 "transforms": "transforms (maps, planner, reward, …)", "policy": "policy",
+                 "transforms": "transforms (maps, planner, reward, …) and TorchRL's env step", "policy": "policy",
                  "collector": "collector (carrier, stacking)", "update": "PPO update"}
 
 
