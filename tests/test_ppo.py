@@ -263,12 +263,17 @@ def test_the_critic_beside_the_actor_gives_the_sequential_update(one_torch_threa
         par.close()
 
 
-def _with_a_slow_critic(trainer, monkeypatch, seconds: float):
-    """A collected batch with its advantages; the critic's step of ``trainer`` sleeps ``seconds`` first."""
-    import time
-
+def _update_batch(trainer):
+    """A collected batch of ``trainer`` with its advantages, flat, as ``_update`` takes it."""
     data = next(trainer._iterator).copy()
     trainer._advantage(data)
+    return data.reshape(-1)
+
+
+def _slow_critic(trainer, monkeypatch, seconds: float) -> None:
+    """The critic's step of ``trainer`` sleeps ``seconds`` first."""
+    import time
+
     critic_step = trainer._critic_step
 
     def slow_critic_step(batch):
@@ -276,18 +281,35 @@ def _with_a_slow_critic(trainer, monkeypatch, seconds: float):
         return critic_step(batch)
 
     monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
-    return data.reshape(-1)
 
 
 def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, monkeypatch):
     """No gradient may land after the update has raised: the critic's step is awaited first."""
     trainer, _ = _tiny_trainer("own")
     try:
-        flat = _with_a_slow_critic(trainer, monkeypatch, 0.3)  # still running when the actor's half fails
+        flat = _update_batch(trainer)
+        _slow_critic(trainer, monkeypatch, 0.3)  # still running when the actor's half fails
         monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
         with pytest.raises(ZeroDivisionError):
             trainer._update(flat)
         assert all(p.grad is not None for p in trainer.critic_net.parameters())  # finished before the raise
+    finally:
+        trainer.close()
+
+
+def test_an_error_in_both_halves_raises_the_actors_and_names_the_critics(one_torch_thread, monkeypatch):
+    trainer, _ = _tiny_trainer("own")
+    try:
+        flat = _update_batch(trainer)
+
+        def failing_critic_step(batch):
+            raise ValueError("critic failed")
+
+        monkeypatch.setattr(trainer, "_critic_step", failing_critic_step)
+        monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
+        with pytest.raises(ZeroDivisionError) as raised:
+            trainer._update(flat)
+        assert any("critic failed" in note for note in raised.value.__notes__)
     finally:
         trainer.close()
 
@@ -298,7 +320,8 @@ def test_the_wait_for_the_critics_thread_is_timed_as_a_part_of_its_own(one_torch
 
     trainer, _ = _tiny_trainer("own")
     try:
-        flat = _with_a_slow_critic(trainer, monkeypatch, 0.1)
+        flat = _update_batch(trainer)
+        _slow_critic(trainer, monkeypatch, 0.1)
         watch = Stopwatch()
         trainer._update(flat, watch)
         steps = trainer.ppo.epochs * trainer.ppo.minibatches

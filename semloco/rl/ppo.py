@@ -472,8 +472,10 @@ class PPOTrainer:
                             total.backward()
                         with watch("critic_wait"):  # the critic's thread, when it finishes after the actor's
                             loss_critic = critic.result()
-                    except BaseException:
-                        critic.exception()  # wait for it first: no gradient may be written after the raise
+                    except BaseException as error:
+                        critic_error = critic.exception()  # wait first: no gradient may land after the raise
+                        if critic_error is not None and critic_error is not error:
+                            error.add_note(f"the critic's thread raised too: {critic_error!r}")
                         raise
                     losses.set("loss_critic", loss_critic)
                 else:
