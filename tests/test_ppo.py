@@ -263,6 +263,15 @@ def test_the_critic_beside_the_actor_gives_the_sequential_update(one_torch_threa
         par.close()
 
 
+@pytest.fixture
+def beside_trainer(one_torch_thread):
+    """A tiny trainer with the critic's loss in its own thread (``ppo.critic_beside_actor``)."""
+    trainer, _ = _tiny_trainer("own")
+    assert trainer._actor_loss is not None
+    yield trainer
+    trainer.close()
+
+
 def _update_batch(trainer):
     """A collected batch of ``trainer`` with its advantages, flat, as ``_update`` takes it."""
     data = next(trainer._iterator).copy()
@@ -283,52 +292,41 @@ def _slow_critic(trainer, monkeypatch, seconds: float) -> None:
     monkeypatch.setattr(trainer, "_critic_step", slow_critic_step)
 
 
-def test_an_error_in_the_actors_half_waits_for_the_critics(one_torch_thread, monkeypatch):
+def test_an_error_in_the_actors_half_waits_for_the_critics(beside_trainer, monkeypatch):
     """No gradient may land after the update has raised: the critic's step is awaited first."""
-    trainer, _ = _tiny_trainer("own")
-    try:
-        flat = _update_batch(trainer)
-        _slow_critic(trainer, monkeypatch, 0.3)  # still running when the actor's half fails
-        monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
-        with pytest.raises(ZeroDivisionError):
-            trainer._update(flat)
-        assert all(p.grad is not None for p in trainer.critic_net.parameters())  # finished before the raise
-    finally:
-        trainer.close()
+    flat = _update_batch(beside_trainer)
+    _slow_critic(beside_trainer, monkeypatch, 0.3)  # still running when the actor's half fails
+    monkeypatch.setattr(beside_trainer, "_actor_loss", lambda batch: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        beside_trainer._update(flat)
+    assert all(p.grad is not None for p in beside_trainer.critic_net.parameters())  # finished before the raise
 
 
-def test_an_error_in_both_halves_raises_the_actors_and_names_the_critics(one_torch_thread, monkeypatch):
-    trainer, _ = _tiny_trainer("own")
-    try:
-        flat = _update_batch(trainer)
+def test_an_error_in_both_halves_raises_the_actors_and_names_the_critics(beside_trainer, monkeypatch):
+    """The actor's error propagates; the critic's, which would otherwise be lost, is in its notes."""
+    flat = _update_batch(beside_trainer)
 
-        def failing_critic_step(batch):
-            raise ValueError("critic failed")
+    def failing_critic_step(batch):
+        raise ValueError("critic failed")
 
-        monkeypatch.setattr(trainer, "_critic_step", failing_critic_step)
-        monkeypatch.setattr(trainer, "_actor_loss", lambda batch: 1 / 0)
-        with pytest.raises(ZeroDivisionError) as raised:
-            trainer._update(flat)
-        assert any("critic failed" in note for note in raised.value.__notes__)
-    finally:
-        trainer.close()
+    monkeypatch.setattr(beside_trainer, "_critic_step", failing_critic_step)
+    monkeypatch.setattr(beside_trainer, "_actor_loss", lambda batch: 1 / 0)
+    with pytest.raises(ZeroDivisionError) as raised:
+        beside_trainer._update(flat)
+    assert any("critic failed" in note for note in raised.value.__notes__)
 
 
-def test_the_wait_for_the_critics_thread_is_timed_as_a_part_of_its_own(one_torch_thread, monkeypatch):
+def test_the_wait_for_the_critics_thread_is_timed_as_a_part_of_its_own(beside_trainer, monkeypatch):
     """``time/critic_wait``: the update's parts account for a critic that finishes after the actor."""
     from semloco.rl.ppo import Stopwatch
 
-    trainer, _ = _tiny_trainer("own")
-    try:
-        flat = _update_batch(trainer)
-        _slow_critic(trainer, monkeypatch, 0.1)
-        watch = Stopwatch()
-        trainer._update(flat, watch)
-        steps = trainer.ppo.epochs * trainer.ppo.minibatches
-        assert watch.seconds["critic_wait"] >= 0.5 * 0.1 * steps
-        assert watch.seconds["backward"] < 0.05 * steps  # the actor's backward, without the sleep
-    finally:
-        trainer.close()
+    flat = _update_batch(beside_trainer)
+    _slow_critic(beside_trainer, monkeypatch, 0.1)
+    watch = Stopwatch()
+    beside_trainer._update(flat, watch)
+    steps = beside_trainer.ppo.epochs * beside_trainer.ppo.minibatches
+    assert watch.seconds["critic_wait"] >= 0.5 * 0.1 * steps
+    assert watch.seconds["backward"] < 0.05 * steps  # the actor's backward, without the sleep
 
 
 @pytest.mark.parametrize("extra", [("networks.critic_map_features=actor",), ("networks.critic_map_features=shared",),
