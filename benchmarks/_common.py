@@ -83,3 +83,29 @@ def task_from_arguments(a):
     cfg = apply_overrides(preset(a.preset), a.overrides)
     task = cfg.stage_task(a.stage)
     return cfg, replace(task, env=replace(task.env, nthread=a.nthread))
+
+
+def time_method(obj, method: str, seconds: dict, key: str, clock=time.perf_counter) -> None:
+    """Add the ``clock`` seconds of every call of ``obj.method`` to ``seconds[key]``. The wrapper is
+    an instance attribute of this ``obj`` only (TorchRL calls the env's and the transforms' hooks
+    as ``self.base_env._step``, ``t._step``, …, so it sees them)."""
+    inner = getattr(obj, method)
+
+    def timed(*args, **kwargs):
+        t = clock()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            seconds[key] = seconds.get(key, 0.0) + clock() - t
+    setattr(obj, method, timed)
+
+
+def time_forward(module, seconds: dict, key: str, clock=time.perf_counter) -> None:
+    """Add the ``clock`` seconds of every forward pass of ``module`` to ``seconds[key]`` (hooks)."""
+    start = {}
+
+    def done(*_):
+        seconds[key] = seconds.get(key, 0.0) + clock() - start["t"]
+
+    module.register_forward_pre_hook(lambda *_: start.update(t=clock()))
+    module.register_forward_hook(done)

@@ -34,7 +34,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs import Transform
 
-from _common import add_task_env_arguments, step_open_loop, stepping_action, task_from_arguments
+from _common import (add_task_env_arguments, step_open_loop, stepping_action, task_from_arguments, time_forward,
+                     time_method)
 from semloco.rl.task import make_env
 
 
@@ -161,32 +162,14 @@ def print_training_parts(cfg, a) -> None:
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
     if trainer.env is None:
         raise SystemExit("--training needs the in-process collector (workers = 1)")
-    env, seconds = trainer.env, collections.Counter()
-
-    def timed(obj, method: str, part: str) -> None:
-        inner = getattr(obj, method)
-
-        def run(*args, **kwargs):
-            t = time.perf_counter()
-            try:
-                return inner(*args, **kwargs)
-            finally:
-                seconds[part] += time.perf_counter() - t
-        setattr(obj, method, run)  # TorchRL calls these hooks as instance attributes
-
-    timed(env, "step_and_maybe_reset", "env")
-    timed(env.base_env, "_step", "base env: step")
-    timed(env.base_env, "_reset", "base env: resets")
+    env, seconds = trainer.env, {}
+    time_method(env, "step_and_maybe_reset", seconds, "env")
+    time_method(env.base_env, "_step", seconds, "base env: step")
+    time_method(env.base_env, "_reset", seconds, "base env: resets")
     for i, t in enumerate(env.transform):
-        timed(t, "_step", f"transform {i}: {type(t).__name__}, step")
-        timed(t, "_reset", f"transform {i}: {type(t).__name__}, resets")
-    start = {}
-
-    def policy_done(*_):
-        seconds["policy"] += time.perf_counter() - start["t"]
-
-    trainer.policy.register_forward_pre_hook(lambda *_: start.update(t=time.perf_counter()))
-    trainer.policy.register_forward_hook(policy_done)
+        time_method(t, "_step", seconds, f"transform {i}: {type(t).__name__}, step")
+        time_method(t, "_reset", seconds, f"transform {i}: {type(t).__name__}, resets")
+    time_forward(trainer.policy, seconds, "policy")
     rows = []
     steps = cfg.ppo.steps_per_env
     for i in range(a.batches + 1):

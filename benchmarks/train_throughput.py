@@ -47,7 +47,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from _common import machine, stepping_action
+from _common import machine, stepping_action, time_forward, time_method
 from semloco.envs import Go2Env
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
@@ -205,32 +205,19 @@ class CollectTimer:
     passes."""
 
     def __init__(self, trainer: PPOTrainer, clock):
-        self.env_s = self.base_s = self.policy_s = 0.0
         env = trainer.env
         if env is None:
             raise ValueError("CollectTimer needs the in-process collector (workers = 1)")
-
-        def timed(fn, counter):
-            def run(*args, **kwargs):
-                t = clock()
-                try:
-                    return fn(*args, **kwargs)
-                finally:
-                    setattr(self, counter, getattr(self, counter) + clock() - t)
-            return run
-
-        # Instance attributes: TorchRL's TransformedEnv calls self.base_env._step / ._reset.
-        env.step_and_maybe_reset = timed(env.step_and_maybe_reset, "env_s")
-        env.base_env._step = timed(env.base_env._step, "base_s")
-        env.base_env._reset = timed(env.base_env._reset, "base_s")
-        self._t = 0.0
-        trainer.policy.register_forward_pre_hook(lambda *_: setattr(self, "_t", clock()))
-        trainer.policy.register_forward_hook(lambda *_: setattr(self, "policy_s", self.policy_s + clock() - self._t))
+        self.seconds: dict[str, float] = {}
+        time_method(env, "step_and_maybe_reset", self.seconds, "env", clock)
+        time_method(env.base_env, "_step", self.seconds, "base", clock)
+        time_method(env.base_env, "_reset", self.seconds, "base", clock)
+        time_forward(trainer.policy, self.seconds, "policy", clock)
 
     def pop(self) -> tuple[float, float, float]:
         """(env steps, base env within them, policy) seconds since the last call."""
-        out = (self.env_s, self.base_s, self.policy_s)
-        self.env_s = self.base_s = self.policy_s = 0.0
+        out = tuple(self.seconds.get(k, 0.0) for k in ("env", "base", "policy"))
+        self.seconds.clear()
         return out
 
 

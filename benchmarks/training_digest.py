@@ -23,6 +23,7 @@ from dataclasses import replace
 
 import torch
 
+from _common import add_task_env_arguments
 from semloco import robot
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.ppo import PPOTrainer
@@ -31,14 +32,11 @@ from semloco.rl.task import make_env
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--stage", type=int, default=0)
+    add_task_env_arguments(p)  # --nthread: for --rollout only (the trainer keeps the preset's)
     p.add_argument("--iterations", type=int, default=6)
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rollout", type=int, default=0, metavar="S", help="digest an env rollout of S steps instead")
-    p.add_argument("--nthread", type=int, default=1, help="--rollout: MuJoCo rollout threads")
-    p.add_argument("--set", dest="overrides", action="append", default=[])
     a = p.parse_args()
     if a.iterations < 1 or a.rollout < 0:
         raise SystemExit("--iterations must be >= 1 and --rollout >= 0")
