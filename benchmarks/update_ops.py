@@ -10,8 +10,9 @@ profile sees every operation; ``ppo.critic_beside_actor`` only moves half of the
 thread). Prints each operation's self CPU time and share, then the same time in groups:
 convolutions (oneDNN's forward and the weight gradients), matrix products (the linear layers and
 their gradients), ELU and its gradient, the sub-pixel rearrangement of the convolutions' input
-gradient, indexing and copies, and the rest. The profiler adds its own cost to every call, so the
-profiled update is a little slower than the unprofiled one printed beside it.
+gradient, indexing and copies, and the rest. The profiler adds its own cost to every call, and the
+machine's speed moves from one update to the next, so the profiled total and the unprofiled update
+printed beside it differ a little.
 """
 
 from __future__ import annotations
