@@ -24,6 +24,16 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch threads"
 
 
+def load_average(fields: int = 3) -> str:
+    """The machine's load average over 1, 5 and 15 minutes (the first ``fields`` of them), as
+    ``/proc/loadavg`` gives it, or ``"n/a"``: whether other jobs shared the cores."""
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:fields])
+    except OSError:
+        return "n/a"
+
+
 def stepping_action(step: int, n: int, amplitude: float = 0.6, frequency: float = 2.0) -> torch.Tensor:
     """An open-loop trot in place: thighs and calves swing in diagonal pairs (``[n, 12]``).
 

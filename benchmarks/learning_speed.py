@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from _common import load_average
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.ppo import PPOTrainer, velocity_probe
 
@@ -79,21 +80,13 @@ def train_and_probe(trainer: PPOTrainer, task, out: Path, *, steps: int, probe_e
             if trainer.env_steps >= next_probe or trainer.env_steps >= steps:
                 next_probe += probe_every
                 probe = velocity_probe(trainer.policy, task, num_envs=probe_envs, seconds=probe_seconds)
-                row = {**m, **probe, "train_s": round(train_s, 1), "load_average": _loadavg()}
+                row = {**m, **probe, "train_s": round(train_s, 1), "load_average": load_average(1)}
                 w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
                 f.flush()
                 print(f"{trainer.env_steps:>9,} steps {train_s:7.0f} s: probe {probe['probe_forward_velocity']:.2f} m/s, "
                       f"falls {probe['probe_fall_rate']:.2f}; train vx {m['forward_velocity']:.2f}/{m['command_vx']:.2f}, "
-                      f"{m['steps_per_s']:.0f} steps/s, load {_loadavg()}"
+                      f"{m['steps_per_s']:.0f} steps/s, load {load_average(1)}"
                       + (f", staleness KL {m['staleness_kl']:.4f}" if "staleness_kl" in m else ""), flush=True)
-
-
-def _loadavg() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return f.read().split()[0]
-    except OSError:
-        return "n/a"
 
 
 if __name__ == "__main__":

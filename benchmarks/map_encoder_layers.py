@@ -10,13 +10,17 @@ backward, the weight gradients, and the input gradient of every convolution afte
 first one's input is the data). The input gradient goes the sub-pixel route that
 :class:`semloco.rl.networks.MapEncoder` takes on a CPU; the other ways to compute the same numbers
 are timed beside it in the same run and printed as a ratio to it: oneDNN's strided backward-data,
-``conv_transpose2d``, and a matrix product followed by ``fold`` (col2im). The last line times a
-plain copy of a tensor as large as the first convolution's output, so that each row can be read
-against what moving its data costs on this machine.
+``conv_transpose2d``, and a matrix product followed by ``fold`` (col2im). Then the whole encoder,
+forward alone (as the policy collects) and forward + backward (as the update trains), and a plain
+copy of a tensor as large as the first convolution's output, so that each row can be read against
+what moving its data costs on this machine.
 
-Timing: thread CPU ms per call (one torch thread computes in the calling thread), median of
-``--reps`` calls after warm-up, the parts interleaved round by round so that a drift in the
-machine's speed hits them alike. Inputs are random: these kernels' cost does not depend on values.
+Timing: thread CPU ms per call on one torch thread (the cpu presets' setting; all of a call's work
+is then in the calling thread), median of ``--reps`` calls after warm-up, the parts interleaved
+round by round so that a drift in the machine's speed hits them alike. The parts run without
+autograd, the kernels alone, but for the head's backward and the whole forward + backward; the
+sum of the parts against the whole pass is autograd's own cost. Inputs are random: these kernels'
+cost does not depend on the values. ``--set`` overrides the preset (e.g. its encoder's channels).
 """
 
 from __future__ import annotations
@@ -26,9 +30,9 @@ import time
 import torch
 from torch.nn import functional as F
 
-from _common import machine
+from _common import load_average, machine
 from semloco.geometry import MAP_SHAPE
-from semloco.rl.config import preset
+from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import MapEncoder, NetworkConfig, _subpixel_kernel
 
 convolution_backward = torch.ops.aten.convolution_backward
@@ -62,7 +66,8 @@ def input_grad_fold(grad, x, conv):
 
 
 def layer_rows(encoder: MapEncoder, maps: torch.Tensor):
-    """``[(name, fn, baseline name or None)]``: each ATen call of one forward + backward pass."""
+    """``[(name, fn, baseline name or None, grad)]``: each ATen call of one forward + backward pass
+    (``grad``: the call needs autograd; the others are timed under ``no_grad``, kernels alone)."""
     rows = []
     convs = [m for m in encoder.conv if isinstance(m, torch.nn.Conv2d)]
     x = maps
@@ -72,29 +77,31 @@ def layer_rows(encoder: MapEncoder, maps: torch.Tensor):
             h = F.elu(y)
             g = torch.randn_like(y)
             rows.append((f"conv {k} forward {tuple(x.shape[1:])} -> {tuple(y.shape[1:])}",
-                         (lambda c=conv, x=x: c(x)), None))
-            rows.append((f"ELU {k} forward", (lambda y=y: F.elu(y)), None))
+                         (lambda c=conv, x=x: c(x)), None, False))
+            rows.append((f"ELU {k} forward", (lambda y=y: F.elu(y)), None, False))
             rows.append((f"ELU {k} backward", (lambda g=g, h=h: torch.ops.aten.elu_backward(g, 1.0, 1.0, 1.0, True, h)),
-                         None))
-            rows.append((f"conv {k} weight + bias gradient", (lambda g=g, x=x, c=conv: weight_grad(g, x, c)), None))
+                         None, False))
+            rows.append((f"conv {k} weight + bias gradient", (lambda g=g, x=x, c=conv: weight_grad(g, x, c)),
+                         None, False))
             if k > 1:
-                kernel = _subpixel_kernel(conv.weight)
+                # the kept route builds its kernel from the weights on every call, as the encoder does
                 base = f"conv {k} input gradient, sub-pixel (kept)"
-                rows.append((base, (lambda g=g, x=x, kr=kernel: input_grad_subpixel(g, x, kr)), None))
-                rows.append(("  oneDNN strided backward-data", (lambda g=g, x=x, c=conv: input_grad_onednn(g, x, c)), base))
-                rows.append(("  conv_transpose2d", (lambda g=g, x=x, c=conv: input_grad_transpose(g, x, c)), base))
-                rows.append(("  matmul + fold (col2im)", (lambda g=g, x=x, c=conv: input_grad_fold(g, x, c)), base))
+                rows.append((base, (lambda g=g, x=x, c=conv: input_grad_subpixel(g, x, _subpixel_kernel(c.weight))),
+                             None, False))
+                rows.append((f"  conv {k}: oneDNN strided backward-data",
+                             (lambda g=g, x=x, c=conv: input_grad_onednn(g, x, c)), base, False))
+                rows.append((f"  conv {k}: conv_transpose2d", (lambda g=g, x=x, c=conv: input_grad_transpose(g, x, c)),
+                             base, False))
+                rows.append((f"  conv {k}: matmul + fold (col2im)", (lambda g=g, x=x, c=conv: input_grad_fold(g, x, c)),
+                             base, False))
             x = h
-        head_in = x
-        rows.append(("head forward (flatten, linear, ELU)", lambda: encoder.head(head_in), None))
-    head_in = head_in.detach().requires_grad_()
+        rows.append(("head forward (flatten, linear, ELU)", (lambda x=x: encoder.head(x)), None, False))
+    head_in = x.detach().requires_grad_()
     head_out = encoder.head(head_in)
     head_grad = torch.randn_like(head_out)
     head_inputs = [head_in] + list(encoder.head.parameters())
     rows.append(("head backward", lambda: torch.autograd.grad(head_out, head_inputs, head_grad, retain_graph=True),
-                 None))
-    first_out = torch.empty(maps.shape[0], convs[0].out_channels, *convs[0](maps[:1]).shape[-2:])
-    rows.append((f"copy of {first_out.numel() / 1e6:.2f} M floats (conv 1's output)", first_out.clone, None))
+                 None, True))
     return rows
 
 
@@ -122,20 +129,22 @@ def main():
     p.add_argument("--networks", choices=("preset", "paper"), default="preset")
     p.add_argument("--batch", type=int, default=0, help="minibatch size (0: the preset's N × T / minibatches)")
     p.add_argument("--reps", type=int, default=15)
-    p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   help="preset overrides, e.g. networks.map_channels=(4,)")
     a = p.parse_args()
-    if a.reps < 1 or a.batch < 0 or a.torch_threads < 1:
-        p.error("--reps and --torch-threads must be >= 1, --batch >= 0")
-    torch.set_num_threads(a.torch_threads)
+    if a.reps < 1 or a.batch < 0:
+        p.error("--reps must be >= 1 and --batch >= 0")
+    # One torch thread, as the cpu presets train: thread CPU time then holds all of a call's work.
+    torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = preset(a.preset)
+    cfg = apply_overrides(preset(a.preset), a.overrides)
     networks = cfg.networks if a.networks == "preset" else NetworkConfig()
     if networks.map_encoder != "cnn":
         p.error(f"preset {a.preset!r} has a {networks.map_encoder!r} map encoder, not the CNN this script splits")
     batch = a.batch or cfg.num_envs * cfg.ppo.steps_per_env // cfg.ppo.minibatches
     encoder = MapEncoder(networks.map_channels, networks.map_features)
     maps = torch.randn(batch, 2, *MAP_SHAPE)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; load average {load_average()}")
     print(f"map encoder: channels {networks.map_channels}, {networks.map_features} features; minibatch {batch}")
     print(f"input-gradient routes agree to {check_input_grads(encoder, maps):.1e}")
 
@@ -147,28 +156,35 @@ def main():
         encoder.zero_grad(set_to_none=True)
         encoder(maps).sum().backward()
 
-    rows = layer_rows(encoder, maps) + [("whole encoder, forward", whole_forward, None),
-                                        ("whole encoder, forward + backward", whole_forward_backward, None)]
-    times: dict[str, list[float]] = {name: [] for name, _, _ in rows}
-    for _, fn, _ in rows:
-        fn()  # warm-up: oneDNN builds its kernels on the first call
-    for _ in range(a.reps):
-        for name, fn, _ in rows:
-            t = time.thread_time()
+    conv1_out = torch.empty(batch, encoder.conv[0].out_channels, *encoder.conv[0](maps[:1]).shape[-2:])
+    parts = layer_rows(encoder, maps)
+    whole = [("whole encoder, forward (no autograd)", whole_forward, None, False),
+             ("whole encoder, forward + backward", whole_forward_backward, None, True),
+             (f"copy of {conv1_out.numel() / 1e6:.2f} M floats (conv 1's output)", conv1_out.clone, None, False)]
+    rows = parts + whole
+
+    def call(fn, grad):
+        with torch.set_grad_enabled(grad):
             fn()
+
+    times: dict[str, list[float]] = {name: [] for name, *_ in rows}
+    for _, fn, _, grad in rows:
+        call(fn, grad)  # warm-up: oneDNN builds its kernels on the first call
+    for _ in range(a.reps):
+        for name, fn, _, grad in rows:
+            t = time.thread_time()
+            call(fn, grad)
             times[name].append(time.thread_time() - t)
     ms = {name: 1e3 * sorted(ts)[len(ts) // 2] for name, ts in times.items()}
-    print(f"{'part':<58} {'ms':>7} {'÷ kept':>7}")
-    parts = 0.0
-    for name, _, base in rows:
+    width = max(len(name) for name in ms) + 2
+    print(f"{'part':<{width}} {'ms':>7} {'÷ kept':>7}")
+    for name, _, base, _ in rows:
         ratio = f"{ms[name] / ms[base]:>7.2f}" if base else ""
-        print(f"{name:<58} {ms[name]:>7.2f} {ratio}")
-        if base is None and not name.startswith(("copy", "whole")):
-            parts += ms[name]
-    print(f"{'sum of the kept parts (one forward + backward)':<58} {parts:>7.2f}")
-    copy = next(n for n in ms if n.startswith("copy"))
-    floats = float(copy.split()[2]) * 1e6
-    print(f"copy bandwidth: {2 * 4 * floats / (ms[copy] * 1e-3) / 1e9:.1f} GB/s (read + write)")
+        print(f"{name:<{width}} {ms[name]:>7.2f} {ratio}")
+    kept = sum(ms[name] for name, _, base, _ in parts if base is None)
+    print(f"{'sum of the kept parts (one forward + backward)':<{width}} {kept:>7.2f}")
+    copy_s = ms[whole[-1][0]] * 1e-3
+    print(f"copy bandwidth: {2 * 4 * conv1_out.numel() / copy_s / 1e9:.1f} GB/s (read + write)")
 
 
 if __name__ == "__main__":

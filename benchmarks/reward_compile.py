@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import time
 
 import torch
 
-from _common import interleaved, machine, step_open_loop
+from _common import interleaved, load_average, machine, step_open_loop
 from semloco.rl.config import preset
 from semloco.rl.task import make_env
 from semloco.rl.transforms import MultiplicativeReward
@@ -82,7 +81,7 @@ def main():
     t_step, _ = interleaved(env_step, lambda: None, a.rounds, 10)
     env.close()
     print(f"machine: {machine()}")
-    print(f"preset {a.preset}, stage 1, N = {n}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"preset {a.preset}, stage 1, N = {n}; load average {load_average()}")
     print(f"compile {compile_s:.1f} s; largest |compiled - eager| reward {float((out_compiled - out_eager).abs().max()):.2e}")
     print("reward evaluation per env step (median of alternating blocks, wall clock):")
     print(f"  the transform's own (eager)   {t_own * 1e3:6.3f} ms  1.00")

@@ -47,7 +47,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from _common import machine, stepping_action, time_forward, time_method
+from _common import load_average, machine, stepping_action, time_forward, time_method
 from semloco.envs import Go2Env
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
@@ -455,7 +455,7 @@ def main():
     print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {n}, density {task.env.density}, "
           f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} "
           f"{cfg.networks.map_channels if cfg.networks.map_encoder == 'cnn' else 'linear map encoder'}, "
-          f"load average {_loadavg()}")
+          f"load average {load_average()}")
 
     bare = Go2Env(task.env)
     td = bare.reset()
@@ -513,7 +513,7 @@ def main():
     print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
           f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
-          f"torch thread(s), critic beside actor: {trainer._actor_loss is not None}; load average {_loadavg()}")
+          f"torch thread(s), critic beside actor: {trainer._actor_loss is not None}; load average {load_average()}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     r_bound = batch / (median(work) / cores)
     print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "
@@ -614,14 +614,6 @@ def update_cpu_time(trainer: PPOTrainer, reps: int) -> float:
         trainer._update_normalizers(d)
         out.append(time.process_time() - t)
     return median(out)
-
-
-def _loadavg() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 if __name__ == "__main__":
