@@ -19,7 +19,7 @@ Timing: thread CPU ms per call on one torch thread (the cpu presets' setting; al
 is then in the calling thread), median of ``--reps`` calls after warm-up, the parts interleaved
 round by round so that a drift in the machine's speed hits them alike. The parts run without
 autograd, the kernels alone, but for the head's backward and the whole forward + backward; the
-sum of the parts against the whole pass is autograd's own cost. Inputs are random: these kernels'
+whole pass less the sum of the parts is autograd's own cost, where the noise lets it show. Inputs are random: these kernels'
 cost does not depend on the values. ``--set`` overrides the preset (e.g. its encoder's channels).
 """
 

@@ -13,7 +13,8 @@ each sub-pixel input gradient), matrix products (the linear layers and their gra
 its gradient, the rest of the sub-pixel input gradient (``pixel_shuffle`` and the padding),
 indexing and copies (the minibatch gathers among them), and the rest. The profiled total is the
 sum of the operations' self times, with the profiler's own cost in it; the unprofiled update
-beside it is the process's CPU time of the same update. The two differ a little.
+beside it is the process's CPU time of another update of the same batch. The two differ by what
+the profiler adds and by how much the machine's speed moves between two updates.
 """
 
 from __future__ import annotations
