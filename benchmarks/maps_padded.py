@@ -1,4 +1,4 @@
-"""The ground-truth maps over fixed-size (padded) tables, eager and compiled, against the kept code.
+"""The ground-truth maps over fixed-size tables, eager and compiled, against the kept code.
 
     python benchmarks/maps_padded.py                  # the cpu preset's stage-1 task env, N = 256
     python benchmarks/maps_padded.py --slack 4        # tables 4 cells wider than this step needs
@@ -8,16 +8,17 @@ ragged list (``nonzero``, ``repeat_interleave``): its sizes depend on the data, 
 ``torch.compile`` splits its graphs. The formulation here has none: each env's valid box slots are
 gathered into a table of ``KV`` rows (``topk`` of the valid flags), each box gets a window of
 ``WX × WY`` cells from its first reachable cell, and out-of-window or invalid pairs are masked.
-The cell-centre arithmetic is the kept code's, so the layers must come out bit-identical (checked
-before timing). ``KV``, ``WX`` and ``WY`` are the smallest that hold the captured step (the most
+A second form tests every cell against each of the ``KV`` gathered slots and takes two
+max-reductions, with no scatter at all. The cell-centre arithmetic is the kept code's, so the
+layers must come out bit-identical (checked before timing). ``KV``, ``WX`` and ``WY`` are the smallest that hold the captured step (the most
 valid slots of an env, the widest windows), plus ``--slack`` cells: the most favourable fixed
 sizes for this step. A real env would need bounds that hold every step.
 
 Rows: thread CPU ms per call on one captured step (``sample_map_layers`` with the transform's
 arguments, after 10 warm-up steps of an open-loop trot), median of interleaved calls, and the ratio
-to the first row: the kept code (with class labels when the transform asks for them; the padded
-form computes the height and cost layers only), the padded form in eager mode, and the padded form
-compiled (``dynamic=False``; the compile time is printed).
+to the first row: the kept code (with class labels when the transform asks for them; the
+fixed-size forms compute the height and cost layers only), then each fixed-size form in eager mode
+and compiled (``dynamic=False``; the compile time is printed).
 """
 
 from __future__ import annotations
@@ -87,6 +88,26 @@ def padded_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Ma
     return top_height.view(n, nx, ny), top_cost.view(n, nx, ny)
 
 
+def dense_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: MapGrid, kv: int):
+    """Height and cost layers ``[N, X, Y]``: every cell against each of the env's ``KV`` gathered
+    box slots, two max-reductions over the slots, no scatter."""
+    slot = torch.topk(box_valid.to(torch.int8), kv, dim=1, sorted=False).indices
+    valid = box_valid.gather(1, slot)
+    box = boxes.gather(1, slot[..., None].expand(-1, -1, 4))[:, None, None]                  # [N, 1, 1, KV, 4]
+    height, cost = box_height.gather(1, slot)[:, None, None], box_cost.gather(1, slot)[:, None, None]
+    xs, ys = grid.axes(base_pose.dtype, base_pose.device)
+    c, s = torch.cos(base_pose[:, 2:3])[:, :, None], torch.sin(base_pose[:, 2:3])[:, :, None]
+    x, y = xs[None, :, None], ys[None, None, :]
+    world_x = ((c * x - s * y) + base_pose[:, 0, None, None])[..., None]                     # [N, X, Y, 1]
+    world_y = ((s * x + c * y) + base_pose[:, 1, None, None])[..., None]
+    inside = valid[:, None, None] & (world_x >= box[..., 0]) & (world_x <= box[..., 2]) \
+        & (world_y >= box[..., 1]) & (world_y <= box[..., 3])
+    pair_height = torch.where(inside, height, 0.0)
+    top_height = pair_height.amax(-1)
+    top_cost = torch.where(inside & (pair_height == top_height[..., None]), cost, 0.0).amax(-1)
+    return top_height, top_cost
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
@@ -130,20 +151,29 @@ def main():
         return padded_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv, wx=wx, wy=wy)
 
     compiled_fn = torch.compile(padded_layers, dynamic=False)
+    compiled_dense_fn = torch.compile(dense_layers, dynamic=False)
 
     def compiled():
         return compiled_fn(pose, boxes, height, cost, valid, grid=grid, kv=kv, wx=wx, wy=wy)
 
+    def dense():
+        return dense_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv)
+
+    def compiled_dense():
+        return compiled_dense_fn(pose, boxes, height, cost, valid, grid=grid, kv=kv)
+
     reference = current()
     t = time.perf_counter()
-    outputs = {"padded, eager": eager(), "padded, compiled": compiled()}
+    outputs = {"padded windows, eager": eager(), "padded windows, compiled": compiled(),
+               "cells × KV slots, eager": dense(), "cells × KV slots, compiled": compiled_dense()}
     compile_s = time.perf_counter() - t
     for name, (h, c) in outputs.items():
         if not (torch.equal(h, reference.height) and torch.equal(c, reference.cost)):
             raise AssertionError(f"{name}: the layers differ from sample_map_layers'")
-    print(f"compile: {compile_s:.1f} s; both padded forms give the kept layers bit for bit")
+    print(f"compile (both forms): {compile_s:.1f} s; every fixed-size form gives the kept layers bit for bit")
     kept_name = "sample_map_layers (kept" + (", with labels)" if label is not None else ")")
-    rows = {kept_name: current, "padded, eager": eager, "padded, compiled": compiled}
+    rows = {kept_name: current, "padded windows, eager": eager, "padded windows, compiled": compiled,
+            "cells × KV slots, eager": dense, "cells × KV slots, compiled": compiled_dense}
     times = {name: [] for name in rows}
     for _ in range(a.reps):
         for name, fn in rows.items():
@@ -154,7 +184,7 @@ def main():
     for name, ts in times.items():
         ms = 1e3 * sorted(ts)[len(ts) // 2]
         base = base or ms
-        print(f"{name:<40} {ms:>8.2f} ms {ms / base:>6.2f}")
+        print(f"{name:<44} {ms:>8.2f} ms {ms / base:>6.2f}")
 
 
 if __name__ == "__main__":
