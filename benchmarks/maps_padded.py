@@ -1,24 +1,30 @@
 """The ground-truth maps over fixed-size tables, eager and compiled, against the kept code.
 
     python benchmarks/maps_padded.py                  # the cpu preset's stage-1 task env, N = 256
-    python benchmarks/maps_padded.py --slack 4        # tables 4 cells wider than this step needs
+    python benchmarks/maps_padded.py --slack 3        # tables 3 cells wider than this step needs
 
 :func:`semloco.perception.sample_map_layers` enumerates the (box, cell) pairs of a step as one
 ragged list (``nonzero``, ``repeat_interleave``): its sizes depend on the data, which is where
-``torch.compile`` splits its graphs. The formulation here has none: each env's valid box slots are
-gathered into a table of ``KV`` rows (``topk`` of the valid flags), each box gets a window of
-``WX × WY`` cells from its first reachable cell, and out-of-window or invalid pairs are masked.
-A second form tests every cell against each of the ``KV`` gathered slots and takes two
+``torch.compile`` splits its graphs. The first formulation here has none: each env's valid box
+slots are gathered into a table of ``KV`` rows (``topk`` of the valid flags), each box gets a
+window of ``WX × WY`` cells from its first reachable cell, and out-of-window or invalid pairs are
+masked. A second form tests every cell against each of the ``KV`` gathered slots and takes two
 max-reductions, with no scatter at all. The cell-centre arithmetic is the kept code's, so the
-layers must come out bit-identical (checked before timing). ``KV``, ``WX`` and ``WY`` are the smallest that hold the captured step (the most
-valid slots of an env, the widest windows), plus ``--slack`` cells: the most favourable fixed
-sizes for this step. A real env would need bounds that hold every step.
+layers must come out bit-identical; that is checked before timing, and the script prints how many
+cells the step covers, how many two or more boxes cover, and how many of those tie on the top
+height, so that the check is seen to cover overlaps. ``KV``, ``WX`` and ``WY`` are the smallest
+that hold the captured step (the most valid slots of an env, the widest windows), plus ``--slack``
+cells: the most favourable fixed sizes for this step. A real env would need bounds that hold every
+step.
 
 Rows: thread CPU ms per call on one captured step (``sample_map_layers`` with the transform's
 arguments, after 10 warm-up steps of an open-loop trot), median of interleaved calls, and the ratio
 to the first row: the kept code (with class labels when the transform asks for them; the
-fixed-size forms compute the height and cost layers only), then each fixed-size form in eager mode
-and compiled (``dynamic=False``; the compile time is printed).
+fixed-size forms compute the height and cost layers only), the kept code compiled (its graphs
+split at ``nonzero``), then each fixed-size form in eager mode and compiled (``dynamic=False``; the
+time of each first, compiling call is printed). Last, the planner's search on the same step, the
+kept culled method against its fixed-size collision test (``method="dense"``, every candidate
+against every box slot), with their results compared.
 """
 
 from __future__ import annotations
@@ -28,10 +34,11 @@ import time
 
 import torch
 
-from _common import load_average, machine, step_open_loop
+from _common import add_task_env_arguments, load_average, machine, step_open_loop, task_from_arguments
 from semloco.perception import transform as maps_transform
-from semloco.perception.maps import _WINDOW_SLACK, MapGrid, sample_map_layers
-from semloco.rl.config import preset
+from semloco.perception.maps import _WINDOW_SLACK, MapGrid, MapLayers, sample_map_layers
+from semloco.planning import search_footholds
+from semloco.planning import transforms as planner_transform
 from semloco.rl.task import make_env
 
 
@@ -68,8 +75,8 @@ def padded_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Ma
     i0, ni, j0, nj = windows(base_pose, box, grid)
     a, b = torch.arange(wx), torch.arange(wy)
     in_window = (a[:, None] < ni[..., None, None]) & (b[None, :] < nj[..., None, None]) & valid[..., None, None]
-    i = (i0[..., None, None] + a[:, None]).clamp(max=nx - 1)                                 # [N, KV, WX, 1]
-    j = (j0[..., None, None] + b[None, :]).clamp(max=ny - 1)                                 # [N, KV, 1, WY]
+    i = (i0[..., None, None] + a[:, None]).clamp(0, nx - 1)                                 # [N, KV, WX, 1]
+    j = (j0[..., None, None] + b[None, :]).clamp(0, ny - 1)                                 # [N, KV, 1, WY]
     xs, ys = grid.axes(base_pose.dtype, base_pose.device)
     x, y = xs[i], ys[j]
     c, s = torch.cos(base_pose[:, 2:3])[..., None, None], torch.sin(base_pose[:, 2:3])[..., None, None]
@@ -108,83 +115,134 @@ def dense_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Map
     return top_height, top_cost
 
 
+def count_covers(base_pose, boxes, box_height, box_valid, grid: MapGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per cell ``[N, X, Y]``: how many valid boxes cover its centre, and whether two of them share
+    the highest top (the tie the cost breaks). Every cell against every slot: slow, for the check."""
+    xs, ys = grid.axes(base_pose.dtype, base_pose.device)
+    c, s = torch.cos(base_pose[:, 2:3])[:, :, None], torch.sin(base_pose[:, 2:3])[:, :, None]
+    x, y = xs[None, :, None], ys[None, None, :]
+    world_x = ((c * x - s * y) + base_pose[:, 0, None, None])[..., None]
+    world_y = ((s * x + c * y) + base_pose[:, 1, None, None])[..., None]
+    box = boxes[:, None, None]
+    inside = box_valid[:, None, None] & (world_x >= box[..., 0]) & (world_x <= box[..., 2]) \
+        & (world_y >= box[..., 1]) & (world_y <= box[..., 3])
+    tops = torch.where(inside, box_height[:, None, None], -1.0)
+    highest = tops.amax(-1, keepdim=True)
+    ties = ((tops == highest) & inside).sum(-1) > 1
+    return inside.sum(-1), ties
+
+
+def capture_step(env, n: int) -> tuple[tuple, tuple]:
+    """The arguments of the maps' and the planner's calls in one step of ``env`` after 10 warm-up
+    steps of an open-loop trot: ``(sample_map_layers args, (search_footholds args, kwargs))``."""
+    maps_args, search_args = [], []
+    kept_maps, kept_search = maps_transform.sample_map_layers, planner_transform.search_footholds
+
+    def maps(*args):
+        maps_args.append(args)
+        return kept_maps(*args)
+
+    def search(*args, **kwargs):
+        search_args.append((args, kwargs))
+        return kept_search(*args, **kwargs)
+
+    td = step_open_loop(env, env.reset(), n, 10)
+    maps_transform.sample_map_layers, planner_transform.search_footholds = maps, search
+    try:
+        step_open_loop(env, td, n, 1, start=10)
+    finally:
+        maps_transform.sample_map_layers, planner_transform.search_footholds = kept_maps, kept_search
+    if not maps_args:
+        raise SystemExit("the task env's TerrainMaps did not rasterise this step")
+    return maps_args[-1], (search_args[-1] if search_args else None)
+
+
+def median_ms(rows: dict, reps: int) -> dict[str, float]:
+    """Median thread CPU ms per call of each ``rows`` function, the calls interleaved."""
+    times = {name: [] for name in rows}
+    for _ in range(reps):
+        for name, fn in rows.items():
+            t = time.thread_time()
+            fn()
+            times[name].append(time.thread_time() - t)
+    return {name: 1e3 * sorted(ts)[len(ts) // 2] for name, ts in times.items()}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu")
+    add_task_env_arguments(p)
     p.add_argument("--slack", type=int, default=0, help="cells added to each window side of the tables")
     p.add_argument("--reps", type=int, default=30)
     a = p.parse_args()
     if a.slack < 0 or a.reps < 1:
         p.error("--slack must be >= 0 and --reps >= 1")
     torch.set_num_threads(1)
-    task = preset(a.preset).stage_task(0)
+    _, task = task_from_arguments(a)
     env = make_env(task)
-    n = task.env.num_envs
-    captured = []
-    kept = maps_transform.sample_map_layers
-
-    def capture(*args):
-        captured.append(args)
-        return kept(*args)
-
-    td = step_open_loop(env, env.reset(), n, 10)
-    maps_transform.sample_map_layers = capture
     try:
-        step_open_loop(env, td, n, 1, start=10)
+        (pose, boxes, height, cost, valid, label, grid), search = capture_step(env, task.env.num_envs)
     finally:
-        maps_transform.sample_map_layers = kept
-    pose, boxes, height, cost, valid, label, grid = captured[-1]
+        env.close()
     if not bool(valid.any()):
         raise SystemExit("the captured step has no valid obstacle: nothing to rasterise")
+    n = valid.shape[0]
     i0, ni, j0, nj = windows(pose, boxes, grid)
     kv = int(valid.sum(1).max())
     wx = int(ni[valid].max()) + a.slack
     wy = int(nj[valid].max()) + a.slack
     print(f"machine: {machine()}; load average {load_average()}")
-    print(f"preset {a.preset}, stage 1, N = {n}, K = {valid.shape[1]} slots; tables KV = {kv}, "
+    print(f"preset {a.preset}, stage {a.stage + 1}, N = {n}, K = {valid.shape[1]} slots; tables KV = {kv}, "
           f"window {wx} × {wy} cells: {n * kv * wx * wy:,} pairs")
 
     def current():
         return sample_map_layers(pose, boxes, height, cost, valid, label, grid)
 
-    def eager():
-        return padded_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv, wx=wx, wy=wy)
-
-    compiled_fn = torch.compile(padded_layers, dynamic=False)
-    compiled_dense_fn = torch.compile(dense_layers, dynamic=False)
-
-    def compiled():
-        return compiled_fn(pose, boxes, height, cost, valid, grid=grid, kv=kv, wx=wx, wy=wy)
-
-    def dense():
-        return dense_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv)
-
-    def compiled_dense():
-        return compiled_dense_fn(pose, boxes, height, cost, valid, grid=grid, kv=kv)
-
     reference = current()
-    t = time.perf_counter()
-    outputs = {"padded windows, eager": eager(), "padded windows, compiled": compiled(),
-               "cells × KV slots, eager": dense(), "cells × KV slots, compiled": compiled_dense()}
-    compile_s = time.perf_counter() - t
-    for name, (h, c) in outputs.items():
+    # What the check below covers: covered cells, and cells that several boxes cover.
+    cover = count_covers(pose, boxes, height, valid, grid)
+    print(f"the step's layers: {int((reference.height > 0).sum()):,} of {reference.height.numel():,} cells "
+          f"covered, {int((cover[0] > 1).sum()):,} by two or more boxes, {int(cover[1].sum()):,} of them "
+          f"with two boxes of the same top")
+
+    kept_compiled = torch.compile(sample_map_layers, dynamic=False)
+    padded_compiled = torch.compile(padded_layers, dynamic=False)
+    dense_compiled = torch.compile(dense_layers, dynamic=False)
+    padded_kw = dict(grid=grid, kv=kv, wx=wx, wy=wy)
+    rows = {
+        "sample_map_layers (kept" + (", with labels)" if label is not None else ")"): current,
+        "sample_map_layers, compiled (breaks at nonzero)":
+            lambda: kept_compiled(pose, boxes, height, cost, valid, label, grid),
+        "padded windows, eager": lambda: padded_layers(pose, boxes, height, cost, valid, **padded_kw),
+        "padded windows, compiled": lambda: padded_compiled(pose, boxes, height, cost, valid, **padded_kw),
+        "cells × KV slots, eager": lambda: dense_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv),
+        "cells × KV slots, compiled": lambda: dense_compiled(pose, boxes, height, cost, valid, grid=grid, kv=kv),
+    }
+    for name, fn in rows.items():
+        t = time.perf_counter()
+        out = fn()
+        first_s = time.perf_counter() - t
+        h, c = (out.height, out.cost) if isinstance(out, MapLayers) else out
         if not (torch.equal(h, reference.height) and torch.equal(c, reference.cost)):
-            raise AssertionError(f"{name}: the layers differ from sample_map_layers'")
-    print(f"compile (both forms): {compile_s:.1f} s; every fixed-size form gives the kept layers bit for bit")
-    kept_name = "sample_map_layers (kept" + (", with labels)" if label is not None else ")")
-    rows = {kept_name: current, "padded windows, eager": eager, "padded windows, compiled": compiled,
-            "cells × KV slots, eager": dense, "cells × KV slots, compiled": compiled_dense}
-    times = {name: [] for name in rows}
-    for _ in range(a.reps):
-        for name, fn in rows.items():
-            t = time.thread_time()
-            fn()
-            times[name].append(time.thread_time() - t)
-    base = None
-    for name, ts in times.items():
-        ms = 1e3 * sorted(ts)[len(ts) // 2]
-        base = base or ms
-        print(f"{name:<44} {ms:>8.2f} ms {ms / base:>6.2f}")
+            raise SystemExit(f"{name}: the layers differ from sample_map_layers'")
+        if "compiled" in name:
+            print(f"{name}: {first_s:.1f} s to compile")
+    print("every form gives the kept layers bit for bit")
+    ms = median_ms(rows, a.reps)
+    base = next(iter(ms.values()))
+    for name, value in ms.items():
+        print(f"{name:<48} {value:>8.2f} ms {value / base:>6.2f}")
+
+    if search is not None:
+        # The planner's own fixed-size collision test: every candidate against every box slot.
+        args, kwargs = search
+        culled, dense = ({**kwargs, "method": m} for m in ("culled", "dense"))
+        same = [torch.equal(x, y) for x, y in zip(search_footholds(*args, **culled), search_footholds(*args, **dense))]
+        print(f"planner search_footholds on the same step: culled and dense agree on targets, costs and "
+              f"safe flags: {all(same)}")
+        ms = median_ms({"culled": lambda: search_footholds(*args, **culled),
+                        "dense": lambda: search_footholds(*args, **dense)}, max(3, a.reps // 5))
+        print(f"{'search_footholds, culled (kept)':<48} {ms['culled']:>8.2f} ms {1.0:>6.2f}")
+        print(f"{'search_footholds, dense (all slots)':<48} {ms['dense']:>8.2f} ms {ms['dense'] / ms['culled']:>6.2f}")
 
 
 if __name__ == "__main__":
