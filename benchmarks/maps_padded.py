@@ -30,6 +30,7 @@ against every box slot), with their results compared.
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 import torch
@@ -204,13 +205,16 @@ def main():
           f"covered, {int((cover[0] > 1).sum()):,} by two or more boxes, {int(cover[1].sum()):,} of them "
           f"with two boxes of the same top")
 
+    # The kept code breaks the graph at its data-dependent sizes (and its input checks); that is
+    # expected here, so Dynamo's warnings about it are silenced.
+    logging.getLogger("torch._dynamo").setLevel(logging.ERROR)
     kept_compiled = torch.compile(sample_map_layers, dynamic=False)
     padded_compiled = torch.compile(padded_layers, dynamic=False)
     dense_compiled = torch.compile(dense_layers, dynamic=False)
     padded_kw = dict(grid=grid, kv=kv, wx=wx, wy=wy)
     rows = {
         "sample_map_layers (kept" + (", with labels)" if label is not None else ")"): current,
-        "sample_map_layers, compiled (breaks at nonzero)":
+        "sample_map_layers, compiled (graph breaks)":
             lambda: kept_compiled(pose, boxes, height, cost, valid, label, grid),
         "padded windows, eager": lambda: padded_layers(pose, boxes, height, cost, valid, **padded_kw),
         "padded windows, compiled": lambda: padded_compiled(pose, boxes, height, cost, valid, **padded_kw),
