@@ -25,6 +25,10 @@ split at ``nonzero``), then each fixed-size form in eager mode and compiled (``d
 time of each first, compiling call is printed). Last, the planner's search on the same step, the
 kept culled method against its fixed-size collision test (``method="dense"``, every candidate
 against every box slot), with their results compared.
+
+When numba is installed (it is not a dependency of semloco), one more row times the kept code's
+arithmetic as a plain compiled loop (:func:`native_layers`): what code outside PyTorch's operators
+could give the maps.
 """
 
 from __future__ import annotations
@@ -114,6 +118,66 @@ def dense_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Map
     top_height = pair_height.amax(-1)
     top_cost = torch.where(inside & (pair_height == top_height[..., None]), cost, 0.0).amax(-1)
     return top_height, top_cost
+
+
+def native_layers():
+    """``fn(base_pose, boxes, box_height, box_cost, box_valid, grid) -> (height, cost)``: the kept
+    code's windows and inside tests as one plain loop over envs, boxes and window cells, compiled by
+    numba (``None`` when numba is not installed). The same float32 operations in the same order, so
+    the layers must come out bit-identical; the running maximum keeps the highest top and, among
+    equal tops, the highest cost, as the two scatters do."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    import math
+
+    import numpy as np
+
+    @numba.njit(cache=False)
+    def raster(cos, sin, px, py, boxes, height, cost, valid, xs, ys, x_min, y_min, res, slack, out_h, out_c):
+        half = np.float32(0.5)
+        nx, ny = xs.shape[0], ys.shape[0]
+        for n in range(valid.shape[0]):
+            c, s = cos[n], sin[n]
+            ac, as_ = abs(c), abs(s)
+            for k in range(valid.shape[1]):
+                if not valid[n, k]:
+                    continue
+                b0, b1, b2, b3 = boxes[n, k, 0], boxes[n, k, 1], boxes[n, k, 2], boxes[n, k, 3]
+                hx, hy = half * (b2 - b0), half * (b3 - b1)
+                dx, dy = half * (b0 + b2) - px[n], half * (b1 + b3) - py[n]
+                u, v = c * dx + s * dy, -s * dx + c * dy
+                eu, ev = hx * ac + hy * as_, hx * as_ + hy * ac
+                i0 = int(min(max(math.ceil((u - eu - x_min) / res - half - slack), 0.0), float(nx)))
+                i1 = int(min(max(math.floor((u + eu - x_min) / res - half + slack), -1.0), float(nx - 1)))
+                j0 = int(min(max(math.ceil((v - ev - y_min) / res - half - slack), 0.0), float(ny)))
+                j1 = int(min(max(math.floor((v + ev - y_min) / res - half + slack), -1.0), float(ny - 1)))
+                h, co = height[n, k], cost[n, k]
+                for i in range(i0, i1 + 1):
+                    cx, sx = c * xs[i], s * xs[i]
+                    for j in range(j0, j1 + 1):
+                        wx = (cx - s * ys[j]) + px[n]
+                        wy = (sx + c * ys[j]) + py[n]
+                        if wx >= b0 and wx <= b2 and wy >= b1 and wy <= b3:
+                            if h > out_h[n, i, j]:
+                                out_h[n, i, j], out_c[n, i, j] = h, co
+                            elif h == out_h[n, i, j] and co > out_c[n, i, j]:
+                                out_c[n, i, j] = co
+
+    def layers(base_pose, boxes, box_height, box_cost, box_valid, grid: MapGrid):
+        f32 = np.float32
+        xs, ys = grid.axes(base_pose.dtype, base_pose.device)
+        out_h = base_pose.new_zeros(base_pose.shape[0], *grid.shape)
+        out_c = torch.zeros_like(out_h)
+        raster(torch.cos(base_pose[:, 2]).numpy(), torch.sin(base_pose[:, 2]).numpy(),
+               base_pose[:, 0].contiguous().numpy(), base_pose[:, 1].contiguous().numpy(), boxes.numpy(),
+               box_height.numpy(), box_cost.numpy(), box_valid.numpy(), xs.numpy(), ys.numpy(),
+               f32(grid.x_min), f32(grid.y_min), f32(grid.resolution), f32(_WINDOW_SLACK), out_h.numpy(), out_c.numpy())
+        return out_h, out_c
+
+    layers.version = numba.__version__
+    return layers
 
 
 def count_covers(base_pose, boxes, box_height, box_valid, grid: MapGrid) -> tuple[torch.Tensor, torch.Tensor]:
@@ -221,6 +285,13 @@ def main():
         "cells × KV slots, eager": lambda: dense_layers(pose, boxes, height, cost, valid, grid=grid, kv=kv),
         "cells × KV slots, compiled": lambda: dense_compiled(pose, boxes, height, cost, valid, grid=grid, kv=kv),
     }
+    native = native_layers()
+    if native is None:
+        print("numba is not installed: no row for the native loop (pip install numba to add it)")
+    elif pose.dtype != torch.float32 or label is not None:
+        print("the native loop handles float32 height and cost layers only: no row for it")
+    else:
+        rows[f"native loop (numba {native.version})"] = lambda: native(pose, boxes, height, cost, valid, grid)
     for name, fn in rows.items():
         t = time.perf_counter()
         out = fn()
@@ -228,7 +299,7 @@ def main():
         h, c = (out.height, out.cost) if isinstance(out, MapLayers) else out
         if not (torch.equal(h, reference.height) and torch.equal(c, reference.cost)):
             raise SystemExit(f"{name}: the layers differ from sample_map_layers'")
-        if "compiled" in name:
+        if "compiled" in name or "native" in name:
             print(f"{name}: {first_s:.1f} s to compile")
     print("every form gives the kept layers bit for bit")
     ms = median_ms(rows, a.reps)
