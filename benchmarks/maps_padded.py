@@ -27,8 +27,9 @@ kept culled method against its fixed-size collision test (``method="dense"``, ev
 against every box slot), with their results compared.
 
 When numba is installed (it is not a dependency of semloco), one more row times the kept code's
-arithmetic as a plain compiled loop (:func:`native_layers`): what code outside PyTorch's operators
-could give the maps.
+arithmetic as a plain compiled loop (:func:`native_layers`), and the planner's culled collision
+test, the largest part of its search, is timed against a native loop of its own
+(:func:`native_collisions`): what code outside PyTorch's operators could give.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ import torch
 from _common import add_task_env_arguments, load_average, machine, step_open_loop, task_from_arguments
 from semloco.perception import transform as maps_transform
 from semloco.perception.maps import _WINDOW_SLACK, MapGrid, MapLayers, sample_map_layers
-from semloco.planning import search_footholds
+from semloco.planning import footholds, search_footholds
 from semloco.planning import transforms as planner_transform
 from semloco.rl.task import make_env
 
@@ -178,6 +179,79 @@ def native_layers():
 
     layers.version = numba.__version__
     return layers
+
+
+def native_collisions():
+    """``fn(centre, c, s, boxes, valid, dilation, grid_size, resolution) -> [B, 4, M·M]`` bool: the
+    planner's culled collision test (``semloco.planning.footholds._culled_box_collisions``) as a
+    plain loop over envs, legs, grid rows and the boxes near each leg, compiled by numba (``None``
+    without numba). The same float32 operations, intervals and difference array, so the masks must
+    come out the same."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    import math
+
+    import numpy as np
+
+    @numba.njit(cache=False)
+    def culled(centre, cos, sin, boxes, valid, dilation, m, res, half, eps, out):
+        one = np.float32(1.0)
+        diff = np.zeros(m + 1, np.int16)
+        near = np.empty(boxes.shape[1], np.int64)
+        for env in range(cos.shape[0]):
+            for leg in range(cos.shape[1]):
+                cx, cy, c, s = centre[env, leg, 0], centre[env, leg, 1], cos[env, leg], sin[env, leg]
+                extent = half * (abs(c) + abs(s)) + eps * (one + (abs(cx) + abs(cy)))
+                num_near = 0  # the boxes whose dilated AABB meets the leg's grid's AABB
+                for k in range(boxes.shape[1]):
+                    if (valid[env, k] and boxes[env, k, 0] - dilation <= cx + extent
+                            and boxes[env, k, 2] + dilation >= cx - extent
+                            and boxes[env, k, 1] - dilation <= cy + extent
+                            and boxes[env, k, 3] + dilation >= cy - extent):
+                        near[num_near] = k
+                        num_near += 1
+                for row in range(m):
+                    along = np.float32(row) * res - half
+                    corner_x = cx + along * c + half * s
+                    corner_y = cy + along * s - half * c
+                    diff[:] = 0
+                    for q in range(num_near):
+                        k = near[q]
+                        # the interval of j along the row inside the box's x slab, then its y slab
+                        lower, upper = slab(corner_x, boxes[env, k, 0] - dilation, boxes[env, k, 2] + dilation,
+                                            -res * s, one)
+                        lower_y, upper_y = slab(corner_y, boxes[env, k, 1] - dilation, boxes[env, k, 3] + dilation,
+                                                res * c, one)
+                        first = min(max(math.ceil(max(lower, lower_y)), 0.0), float(m))
+                        stop = min(max(math.floor(min(upper, upper_y)), -1.0), float(m - 1)) + 1.0
+                        if first < stop:
+                            diff[int(first)] += 1
+                            diff[int(stop)] -= 1
+                    covering = 0
+                    for j in range(m):
+                        covering += diff[j]
+                        out[env, leg, row * m + j] = covering > 0
+
+    @numba.njit(cache=False)
+    def slab(origin, low, high, step, one):
+        """``_slab_interval`` for one row and one box."""
+        if step == 0:
+            inside = origin >= low and origin <= high
+            return (-np.inf, np.inf) if inside else (np.inf, -np.inf)
+        inverse = one / step
+        t_low, t_high = (low - origin) * inverse, (high - origin) * inverse
+        return min(t_low, t_high), max(t_low, t_high)
+
+    def collisions(centre, c, s, boxes, valid, dilation, grid_size, resolution):
+        f32 = np.float32
+        out = np.zeros((centre.shape[0], centre.shape[1], grid_size * grid_size), np.bool_)
+        culled(centre.numpy(), c.numpy(), s.numpy(), boxes.numpy(), valid.numpy(), f32(dilation), grid_size,
+               f32(resolution), f32((grid_size - 1) // 2 * resolution), f32(1e-5), out)
+        return torch.from_numpy(out)
+
+    return collisions
 
 
 def count_covers(base_pose, boxes, box_height, box_valid, grid: MapGrid) -> tuple[torch.Tensor, torch.Tensor]:
@@ -318,6 +392,24 @@ def main():
                         "dense": lambda: search_footholds(*args, **dense)}, max(3, a.reps // 5))
         print(f"{'search_footholds, culled (kept)':<48} {ms['culled']:>8.2f} ms {1.0:>6.2f}")
         print(f"{'search_footholds, dense (all slots)':<48} {ms['dense']:>8.2f} ms {ms['dense'] / ms['culled']:>6.2f}")
+        native_culled = native_collisions()
+        if native_culled is not None:
+            # The collision test alone, the largest part of the culled search, kept against native.
+            raibert_xy, base_pose, boxes_, box_valid = args[:4]
+            batch = raibert_xy.shape[:-2]
+            raibert = raibert_xy.reshape(-1, 4, 2)
+            leg_pose = footholds._per_leg_pose("base_pose", base_pose.to(raibert.dtype), batch)
+            centre, c, s = footholds._grid_world(leg_pose, raibert)
+            flat = (centre, c, s, boxes_.reshape(raibert.shape[0], -1, 4), box_valid.reshape(raibert.shape[0], -1),
+                    kwargs["foot_radius"] + kwargs["margin"], kwargs["grid_size"], kwargs["resolution"])
+            kept_mask, native_mask = footholds._culled_box_collisions(*flat), native_culled(*flat)
+            print(f"the culled collision test, kept and as a native loop: the same masks: "
+                  f"{torch.equal(kept_mask, native_mask)} ({int(kept_mask.sum()):,} colliding candidates)")
+            ms = median_ms({"kept": lambda: footholds._culled_box_collisions(*flat),
+                            "native": lambda: native_culled(*flat)}, a.reps)
+            print(f"{'culled collision test (kept)':<48} {ms['kept']:>8.2f} ms {1.0:>6.2f}")
+            print(f"{'culled collision test, native loop (numba)':<48} {ms['native']:>8.2f} ms "
+                  f"{ms['native'] / ms['kept']:>6.2f}")
 
 
 if __name__ == "__main__":
