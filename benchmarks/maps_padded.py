@@ -9,7 +9,7 @@ ragged list (``nonzero``, ``repeat_interleave``): its sizes depend on the data, 
 slots are gathered into a table of ``KV`` rows (``topk`` of the valid flags), each box gets a
 window of ``WX × WY`` cells from its first reachable cell, and out-of-window or invalid pairs are
 masked. A second form tests every cell against each of the ``KV`` gathered slots and takes two
-max-reductions, with no scatter at all. The cell-centre arithmetic is the kept code's, so the
+max-reductions, with no scatter at all. The cell-centre and window arithmetic is the kept code's (``cell_world_xy``, ``box_windows``), so the
 layers must come out bit-identical; that is checked before timing, and the script prints how many
 cells the step covers, how many two or more boxes cover, and how many of those tie on the top
 height, so that the check is seen to cover overlaps. ``KV``, ``WX`` and ``WY`` are the smallest
@@ -42,32 +42,10 @@ import torch
 
 from _common import add_task_env_arguments, load_average, machine, step_open_loop, task_from_arguments
 from semloco.perception import transform as maps_transform
-from semloco.perception.maps import _WINDOW_SLACK, MapGrid, MapLayers, sample_map_layers
+from semloco.perception.maps import _WINDOW_SLACK, MapGrid, MapLayers, box_windows, cell_world_xy, sample_map_layers
 from semloco.planning import footholds, search_footholds
 from semloco.planning import transforms as planner_transform
 from semloco.rl.task import make_env
-
-
-def windows(base_pose, boxes, grid: MapGrid):
-    """Each box's first cell index and window length along heading x and y, ``[N, K]`` each: the
-    kept code's arithmetic."""
-    res = grid.resolution
-    cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
-    half_x = 0.5 * (boxes[..., 2] - boxes[..., 0])
-    half_y = 0.5 * (boxes[..., 3] - boxes[..., 1])
-    dx = 0.5 * (boxes[..., 0] + boxes[..., 2]) - base_pose[:, 0:1]
-    dy = 0.5 * (boxes[..., 1] + boxes[..., 3]) - base_pose[:, 1:2]
-    u, v = cos * dx + sin * dy, -sin * dx + cos * dy
-    eu = half_x * cos.abs() + half_y * sin.abs()
-    ev = half_x * sin.abs() + half_y * cos.abs()
-
-    def window(centre, extent, lo, count):
-        first = torch.ceil((centre - extent - lo) / res - 0.5 - _WINDOW_SLACK)
-        last = torch.floor((centre + extent - lo) / res - 0.5 + _WINDOW_SLACK)
-        first, last = first.clamp(0, count).long(), last.clamp(-1, count - 1).long()
-        return first, (last - first + 1).clamp(min=0)
-
-    return (*window(u, eu, grid.x_min, grid.shape[0]), *window(v, ev, grid.y_min, grid.shape[1]))
 
 
 def padded_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: MapGrid, kv: int, wx: int, wy: int):
@@ -78,7 +56,7 @@ def padded_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Ma
     valid = box_valid.gather(1, slot)
     box = boxes.gather(1, slot[..., None].expand(-1, -1, 4))
     height, cost = box_height.gather(1, slot), box_cost.gather(1, slot)
-    i0, ni, j0, nj = windows(base_pose, box, grid)
+    i0, ni, j0, nj = box_windows(base_pose, box, grid)
     a, b = torch.arange(wx), torch.arange(wy)
     in_window = (a[:, None] < ni[..., None, None]) & (b[None, :] < nj[..., None, None]) & valid[..., None, None]
     i = (i0[..., None, None] + a[:, None]).clamp(0, nx - 1)                                 # [N, KV, WX, 1]
@@ -101,6 +79,13 @@ def padded_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Ma
     return top_height.view(n, nx, ny), top_cost.view(n, nx, ny)
 
 
+def cells_inside(base_pose, box, valid, grid: MapGrid) -> torch.Tensor:
+    """``[N, X, Y, K]`` bool: which valid boxes ``box [N, 1, 1, K, 4]`` cover each cell centre."""
+    world_x, world_y = (w[..., None] for w in cell_world_xy(base_pose, grid))               # [N, X, Y, 1]
+    return valid[:, None, None] & (world_x >= box[..., 0]) & (world_x <= box[..., 2]) \
+        & (world_y >= box[..., 1]) & (world_y <= box[..., 3])
+
+
 def dense_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: MapGrid, kv: int):
     """Height and cost layers ``[N, X, Y]``: every cell against each of the env's ``KV`` gathered
     box slots, two max-reductions over the slots, no scatter."""
@@ -108,13 +93,7 @@ def dense_layers(base_pose, boxes, box_height, box_cost, box_valid, *, grid: Map
     valid = box_valid.gather(1, slot)
     box = boxes.gather(1, slot[..., None].expand(-1, -1, 4))[:, None, None]                  # [N, 1, 1, KV, 4]
     height, cost = box_height.gather(1, slot)[:, None, None], box_cost.gather(1, slot)[:, None, None]
-    xs, ys = grid.axes(base_pose.dtype, base_pose.device)
-    c, s = torch.cos(base_pose[:, 2:3])[:, :, None], torch.sin(base_pose[:, 2:3])[:, :, None]
-    x, y = xs[None, :, None], ys[None, None, :]
-    world_x = ((c * x - s * y) + base_pose[:, 0, None, None])[..., None]                     # [N, X, Y, 1]
-    world_y = ((s * x + c * y) + base_pose[:, 1, None, None])[..., None]
-    inside = valid[:, None, None] & (world_x >= box[..., 0]) & (world_x <= box[..., 2]) \
-        & (world_y >= box[..., 1]) & (world_y <= box[..., 3])
+    inside = cells_inside(base_pose, box, valid, grid)
     pair_height = torch.where(inside, height, 0.0)
     top_height = pair_height.amax(-1)
     top_cost = torch.where(inside & (pair_height == top_height[..., None]), cost, 0.0).amax(-1)
@@ -257,14 +236,7 @@ def native_collisions():
 def count_covers(base_pose, boxes, box_height, box_valid, grid: MapGrid) -> tuple[torch.Tensor, torch.Tensor]:
     """Per cell ``[N, X, Y]``: how many valid boxes cover its centre, and whether two of them share
     the highest top (the tie the cost breaks). Every cell against every slot: slow, for the check."""
-    xs, ys = grid.axes(base_pose.dtype, base_pose.device)
-    c, s = torch.cos(base_pose[:, 2:3])[:, :, None], torch.sin(base_pose[:, 2:3])[:, :, None]
-    x, y = xs[None, :, None], ys[None, None, :]
-    world_x = ((c * x - s * y) + base_pose[:, 0, None, None])[..., None]
-    world_y = ((s * x + c * y) + base_pose[:, 1, None, None])[..., None]
-    box = boxes[:, None, None]
-    inside = box_valid[:, None, None] & (world_x >= box[..., 0]) & (world_x <= box[..., 2]) \
-        & (world_y >= box[..., 1]) & (world_y <= box[..., 3])
+    inside = cells_inside(base_pose, boxes[:, None, None], box_valid, grid)
     tops = torch.where(inside, box_height[:, None, None], -1.0)
     highest = tops.amax(-1, keepdim=True)
     ties = ((tops == highest) & inside).sum(-1) > 1
@@ -325,7 +297,7 @@ def main():
     if not bool(valid.any()):
         raise SystemExit("the captured step has no valid obstacle: nothing to rasterise")
     n = valid.shape[0]
-    i0, ni, j0, nj = windows(pose, boxes, grid)
+    i0, ni, j0, nj = box_windows(pose, boxes, grid)
     kv = int(valid.sum(1).max())
     wx = int(ni[valid].max()) + a.slack
     wy = int(nj[valid].max()) + a.slack

@@ -133,6 +133,58 @@ def _check_obstacles(base_pose, boxes, box_height, box_cost, box_valid, box_labe
         )
 
 
+def cell_world_xy(base_pose: torch.Tensor, grid: MapGrid = DEFAULT_GRID, cos: torch.Tensor | None = None,
+                  sin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """World x and y of every cell centre of ``grid`` in the heading frame of ``base_pose [N, 3]``,
+    ``[N, X, Y]`` each (m); ``cos``, ``sin`` ``[N, 1]``: the yaw's, when the caller has them.
+
+    This is semloco.geometry's heading_to_world (c·x − s·y + p_x, s·x + c·y + p_y) written
+    separably over the grid axes: the same products and sums, so bit-identical to it (a cell is
+    covered exactly when the world point other modules compute for it lies in the box), at a
+    quarter of the cost."""
+    if cos is None or sin is None:
+        cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
+    xs, ys = grid.axes(base_pose.dtype, base_pose.device)
+    c3, s3 = cos[:, :, None], sin[:, :, None]
+    xs3, ys3 = xs[None, :, None], ys[None, None, :]
+    return (c3 * xs3 - s3 * ys3) + base_pose[:, 0, None, None], (s3 * xs3 + c3 * ys3) + base_pose[:, 1, None, None]
+
+
+def box_windows(base_pose: torch.Tensor, boxes: torch.Tensor, grid: MapGrid = DEFAULT_GRID,
+                cos: torch.Tensor | None = None, sin: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The window of cells each box can cover, ``(i0, ni, j0, nj)``, each ``[N, K]`` long: the first
+    cell index along heading x and the window's length, then the same along y (lengths 0 for a box
+    outside the grid). The window holds the box's footprint rotated into the heading frame of
+    ``base_pose [N, 3]`` (its bounding rectangle), with a little slack, so that a cell centre on a box
+    edge is still tested; the exact inside test decides. ``cos``, ``sin`` ``[N, 1]``: the yaw's, when
+    the caller has them."""
+    res = grid.resolution
+    if cos is None or sin is None:
+        cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
+    # Each box's footprint in the heading frame: centre (u, v), half extents of its rotated
+    # bounding rectangle (eu, ev); hence the range of cell indices it can reach.
+    half_x = 0.5 * (boxes[..., 2] - boxes[..., 0])
+    half_y = 0.5 * (boxes[..., 3] - boxes[..., 1])
+    dx = 0.5 * (boxes[..., 0] + boxes[..., 2]) - base_pose[:, 0:1]
+    dy = 0.5 * (boxes[..., 1] + boxes[..., 3]) - base_pose[:, 1:2]
+    u = cos * dx + sin * dy
+    v = -sin * dx + cos * dy
+    ac, as_ = cos.abs(), sin.abs()
+    eu = half_x * ac + half_y * as_
+    ev = half_x * as_ + half_y * ac
+
+    def index_window(centre, extent, lo, count):
+        first = torch.ceil((centre - extent - lo) / res - 0.5 - _WINDOW_SLACK)
+        last = torch.floor((centre + extent - lo) / res - 0.5 + _WINDOW_SLACK)
+        # Clamp in float first so that far-away boxes cannot overflow the integer cast.
+        first = first.clamp(0, count).long()
+        last = last.clamp(-1, count - 1).long()
+        return first, (last - first + 1).clamp(min=0)
+
+    return (*index_window(u, eu, grid.x_min, grid.shape[0]), *index_window(v, ev, grid.y_min, grid.shape[1]))
+
+
 def sample_map_layers(
     base_pose: torch.Tensor,
     boxes: torch.Tensor,
@@ -165,44 +217,14 @@ def sample_map_layers(
     n, k = box_valid.shape
     nx, ny = grid.shape
     dtype, device = base_pose.dtype, base_pose.device
-    res = grid.resolution
     boxes = boxes.to(dtype)
     box_height = box_height.to(dtype)
     box_cost = box_cost.to(dtype)
 
-    # World coordinates of every cell centre, [N * X * Y] each. This is semloco.geometry's
-    # heading_to_world (c·x − s·y + p_x, s·x + c·y + p_y) written separably over the grid axes:
-    # the same products and sums, so bit-identical to it (a cell is covered exactly when the world
-    # point other modules compute for it lies in the box), at a quarter of the cost.
     cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
-    xs, ys = grid.axes(dtype, device)
-    c3, s3 = cos[:, :, None], sin[:, :, None]
-    xs3, ys3 = xs[None, :, None], ys[None, None, :]
-    cell_wx = ((c3 * xs3 - s3 * ys3) + base_pose[:, 0, None, None]).reshape(-1)
-    cell_wy = ((s3 * xs3 + c3 * ys3) + base_pose[:, 1, None, None]).reshape(-1)
+    cell_wx, cell_wy = (w.reshape(-1) for w in cell_world_xy(base_pose, grid, cos, sin))
 
-    # Each box's footprint in the heading frame: centre (u, v), half extents of its rotated
-    # bounding rectangle (eu, ev); hence the range of cell indices it can reach.
-    half_x = 0.5 * (boxes[..., 2] - boxes[..., 0])
-    half_y = 0.5 * (boxes[..., 3] - boxes[..., 1])
-    dx = 0.5 * (boxes[..., 0] + boxes[..., 2]) - base_pose[:, 0:1]
-    dy = 0.5 * (boxes[..., 1] + boxes[..., 3]) - base_pose[:, 1:2]
-    u = cos * dx + sin * dy
-    v = -sin * dx + cos * dy
-    ac, as_ = cos.abs(), sin.abs()
-    eu = half_x * ac + half_y * as_
-    ev = half_x * as_ + half_y * ac
-
-    def index_window(centre, extent, lo, count):
-        first = torch.ceil((centre - extent - lo) / res - 0.5 - _WINDOW_SLACK)
-        last = torch.floor((centre + extent - lo) / res - 0.5 + _WINDOW_SLACK)
-        # Clamp in float first so that far-away boxes cannot overflow the integer cast.
-        first = first.clamp(0, count).long()
-        last = last.clamp(-1, count - 1).long()
-        return first, (last - first + 1).clamp(min=0)
-
-    i0, ni = index_window(u, eu, grid.x_min, nx)
-    j0, nj = index_window(v, ev, grid.y_min, ny)
+    i0, ni, j0, nj = box_windows(base_pose, boxes, grid, cos, sin)
     pairs_per_box = torch.where(box_valid, ni * nj, 0).reshape(-1)
 
     height = torch.zeros(n * nx * ny, dtype=dtype, device=device)
