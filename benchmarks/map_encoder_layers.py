@@ -26,11 +26,11 @@ cost does not depend on the values. ``--set`` overrides the preset (e.g. its enc
 from __future__ import annotations
 
 import argparse
-import time
+
 import torch
 from torch.nn import functional as F
 
-from _common import load_average, machine
+from _common import interleaved_thread_ms, load_average, machine
 from semloco.geometry import MAP_SHAPE
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import MapEncoder, NetworkConfig, _subpixel_kernel
@@ -38,14 +38,18 @@ from semloco.rl.networks import MapEncoder, NetworkConfig, _subpixel_kernel
 convolution_backward = torch.ops.aten.convolution_backward
 
 
-def weight_grad(grad, x, conv):
+def _conv_backward(grad, x, conv, outputs):
+    """ATen's backward of a stride-2, padding-1 convolution; ``outputs``: (input, weight, bias) grads."""
     return convolution_backward(grad, x, conv.weight, [conv.out_channels], [2, 2], [1, 1], [1, 1], False,
-                                [0, 0], 1, [False, True, True])
+                                [0, 0], 1, list(outputs))
+
+
+def weight_grad(grad, x, conv):
+    return _conv_backward(grad, x, conv, (False, True, True))
 
 
 def input_grad_onednn(grad, x, conv):
-    return convolution_backward(grad, x, conv.weight, [conv.out_channels], [2, 2], [1, 1], [1, 1], False,
-                                [0, 0], 1, [True, False, False])[0]
+    return _conv_backward(grad, x, conv, (True, False, False))[0]
 
 
 def input_grad_subpixel(grad, x, kernel):
@@ -163,19 +167,16 @@ def main():
              (f"copy of {conv1_out.numel() / 1e6:.2f} M floats (conv 1's output)", conv1_out.clone, None, False)]
     rows = parts + whole
 
-    def call(fn, grad):
-        with torch.set_grad_enabled(grad):
-            fn()
+    def with_grad_mode(fn, grad):
+        def call():
+            with torch.set_grad_enabled(grad):
+                fn()
+        return call
 
-    times: dict[str, list[float]] = {name: [] for name, *_ in rows}
-    for _, fn, _, grad in rows:
-        call(fn, grad)  # warm-up: oneDNN builds its kernels on the first call
-    for _ in range(a.reps):
-        for name, fn, _, grad in rows:
-            t = time.thread_time()
-            call(fn, grad)
-            times[name].append(time.thread_time() - t)
-    ms = {name: 1e3 * sorted(ts)[len(ts) // 2] for name, ts in times.items()}
+    calls = {name: with_grad_mode(fn, grad) for name, fn, _, grad in rows}
+    for call in calls.values():
+        call()  # warm-up: oneDNN builds its kernels on the first call
+    ms = interleaved_thread_ms(calls, a.reps)
     width = max(len(name) for name in ms) + 2
     print(f"{'part':<{width}} {'ms':>7} {'÷ kept':>7}")
     for name, _, base, _ in rows:

@@ -40,7 +40,8 @@ import time
 
 import torch
 
-from _common import add_task_env_arguments, load_average, machine, step_open_loop, task_from_arguments
+from _common import (add_task_env_arguments, interleaved_thread_ms, load_average, machine, step_open_loop,
+                     task_from_arguments)
 from semloco.perception import transform as maps_transform
 from semloco.perception.maps import _WINDOW_SLACK, MapGrid, MapLayers, box_windows, cell_world_xy, sample_map_layers
 from semloco.planning import footholds, search_footholds
@@ -268,17 +269,6 @@ def capture_step(env, n: int) -> tuple[tuple, tuple]:
     return maps_args[-1], (search_args[-1] if search_args else None)
 
 
-def median_ms(rows: dict, reps: int) -> dict[str, float]:
-    """Median thread CPU ms per call of each ``rows`` function, the calls interleaved."""
-    times = {name: [] for name in rows}
-    for _ in range(reps):
-        for name, fn in rows.items():
-            t = time.thread_time()
-            fn()
-            times[name].append(time.thread_time() - t)
-    return {name: 1e3 * sorted(ts)[len(ts) // 2] for name, ts in times.items()}
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_task_env_arguments(p)
@@ -348,7 +338,7 @@ def main():
         if "compiled" in name or "native" in name:
             print(f"{name}: {first_s:.1f} s to compile")
     print("every form gives the kept layers bit for bit")
-    ms = median_ms(rows, a.reps)
+    ms = interleaved_thread_ms(rows, a.reps)
     base = next(iter(ms.values()))
     for name, value in ms.items():
         print(f"{name:<48} {value:>8.2f} ms {value / base:>6.2f}")
@@ -360,7 +350,7 @@ def main():
         same = [torch.equal(x, y) for x, y in zip(search_footholds(*args, **culled), search_footholds(*args, **dense))]
         print(f"planner search_footholds on the same step: culled and dense agree on targets, costs and "
               f"safe flags: {all(same)}")
-        ms = median_ms({"culled": lambda: search_footholds(*args, **culled),
+        ms = interleaved_thread_ms({"culled": lambda: search_footholds(*args, **culled),
                         "dense": lambda: search_footholds(*args, **dense)}, max(3, a.reps // 5))
         print(f"{'search_footholds, culled (kept)':<48} {ms['culled']:>8.2f} ms {1.0:>6.2f}")
         print(f"{'search_footholds, dense (all slots)':<48} {ms['dense']:>8.2f} ms {ms['dense'] / ms['culled']:>6.2f}")
@@ -377,7 +367,7 @@ def main():
             kept_mask, native_mask = footholds._culled_box_collisions(*flat), native_culled(*flat)
             print(f"the culled collision test, kept and as a native loop: the same masks: "
                   f"{torch.equal(kept_mask, native_mask)} ({int(kept_mask.sum()):,} colliding candidates)")
-            ms = median_ms({"kept": lambda: footholds._culled_box_collisions(*flat),
+            ms = interleaved_thread_ms({"kept": lambda: footholds._culled_box_collisions(*flat),
                             "native": lambda: native_culled(*flat)}, a.reps)
             print(f"{'culled collision test (kept)':<48} {ms['kept']:>8.2f} ms {1.0:>6.2f}")
             print(f"{'culled collision test, native loop (numba)':<48} {ms['native']:>8.2f} ms "
