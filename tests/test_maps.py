@@ -176,6 +176,37 @@ def test_matches_dense_reference_on_random_scenes():
     assert torch.equal(layers.label, lab)
 
 
+def test_cell_world_coordinates_are_heading_to_worlds_bit_for_bit():
+    from semloco.perception.maps import cell_world_xy
+
+    pose, _ = random_scene(seed=3)
+    wx, wy = cell_world_xy(pose)
+    world = heading_to_world(map_cell_centres().reshape(1, -1, 2).expand(pose.shape[0], -1, -1), pose)
+    assert wx.shape == wy.shape == (pose.shape[0],) + MAP_SHAPE
+    assert torch.equal(wx.reshape(pose.shape[0], -1), world[..., 0])
+    assert torch.equal(wy.reshape(pose.shape[0], -1), world[..., 1])
+
+
+def test_every_cell_a_box_covers_lies_in_its_window():
+    from semloco.perception.maps import box_windows, cell_world_xy
+
+    pose, obs = random_scene(seed=4)
+    boxes = obs[keys.OBSTACLE_AABB]
+    i0, ni, j0, nj = box_windows(pose, boxes)
+    wx, wy = (w[..., None] for w in cell_world_xy(pose))                        # [N, X, Y, 1]
+    b = boxes[:, None, None]
+    inside = (wx >= b[..., 0]) & (wx <= b[..., 2]) & (wy >= b[..., 1]) & (wy <= b[..., 3])   # [N, X, Y, K]
+    i = torch.arange(MAP_SHAPE[0])[None, :, None, None]
+    j = torch.arange(MAP_SHAPE[1])[None, None, :, None]
+    in_window = (i >= i0[:, None, None]) & (i < (i0 + ni)[:, None, None]) \
+        & (j >= j0[:, None, None]) & (j < (j0 + nj)[:, None, None])
+    assert inside.any()
+    assert not (inside & ~in_window).any()
+    # a box far outside the grid gets an empty window
+    far = torch.tensor([[[50.0, 50.0, 50.2, 50.2]]]).expand(pose.shape[0], 1, 4)
+    assert (box_windows(pose, far)[1] * box_windows(pose, far)[3] == 0).all()
+
+
 def test_translating_the_scene_leaves_the_maps_unchanged():
     pose, obs = random_scene(seed=1)
     shift = torch.tensor([0.75, -0.5])  # exactly representable: no rounding at cell edges
