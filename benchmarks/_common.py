@@ -132,3 +132,31 @@ def time_forward(module, seconds: dict, key: str, clock=time.perf_counter) -> No
 
     module.register_forward_pre_hook(lambda *_: start.update(t=clock()))
     module.register_forward_hook(done)
+
+
+def capture_step(env, n: int) -> tuple[tuple, tuple]:
+    """The arguments of the maps' and the planner's calls in one step of ``env`` after 10 warm-up
+    steps of an open-loop trot: ``(sample_map_layers args, (search_footholds args, kwargs))``."""
+    from semloco.perception import transform as maps_transform
+    from semloco.planning import transforms as planner_transform
+
+    maps_args, search_args = [], []
+    kept_maps, kept_search = maps_transform.sample_map_layers, planner_transform.search_footholds
+
+    def maps(*args):
+        maps_args.append(args)
+        return kept_maps(*args)
+
+    def search(*args, **kwargs):
+        search_args.append((args, kwargs))
+        return kept_search(*args, **kwargs)
+
+    td = step_open_loop(env, env.reset(), n, 10)
+    maps_transform.sample_map_layers, planner_transform.search_footholds = maps, search
+    try:
+        step_open_loop(env, td, n, 1, start=10)
+    finally:
+        maps_transform.sample_map_layers, planner_transform.search_footholds = kept_maps, kept_search
+    if not maps_args:
+        raise SystemExit("the task env's TerrainMaps did not rasterise this step")
+    return maps_args[-1], (search_args[-1] if search_args else None)

@@ -10,3 +10,9 @@ if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1 && command -v apt-get >/dev/n
 fi
 python -m pip install -q -c constraints.txt -e ".[dev]"
 python -m pytest -q "$@"
+# With numba installed (the dev extras) the maps and the planner run semloco.native's kernels; their
+# hand-computed tests run once more on the PyTorch path, the one a plain install takes.
+if [ "$#" -eq 0 ] && python -c "import numba" 2>/dev/null; then
+  SEMLOCO_NATIVE=0 python -m pytest -q tests/test_maps.py tests/test_planner.py tests/test_collisions.py \
+    tests/test_terrain_maps_transform.py
+fi

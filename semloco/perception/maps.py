@@ -14,7 +14,8 @@ Speed: a box covers only the few cells inside its footprint, so instead of testi
 against every box (``N × 720 × K``) each box gets the window of cell indices that its rotated
 footprint can reach; the windows are enumerated as one flat ragged list of (box, cell) pairs,
 each pair is tested exactly in the world frame, and the winners are found with
-``scatter_reduce(amax)``.
+``scatter_reduce(amax)``. With numba installed, the same arithmetic runs as one compiled loop
+(:mod:`semloco.native`), bit for bit the same layers.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import NamedTuple
 
 import torch
 
+from semloco import native
 from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 
 # Cell-index slack (in cells) when computing each box's candidate window, so that a cell centre
@@ -95,7 +97,7 @@ class MapLayers(NamedTuple):
     """Semantic class index (long) of the covering box, 0 on bare floor; ``None`` if no labels given."""
 
 
-def _check_obstacles(base_pose, boxes, box_height, box_cost, box_valid, box_label):
+def _check_obstacle_shapes(base_pose, boxes, box_height, box_cost, box_valid, box_label):
     if base_pose.ndim != 2 or base_pose.shape[-1] != 3:
         raise ValueError(f"base_pose must be [N, 3] (x, y, yaw), got shape {tuple(base_pose.shape)}")
     n = base_pose.shape[0]
@@ -117,6 +119,9 @@ def _check_obstacles(base_pose, boxes, box_height, box_cost, box_valid, box_labe
         raise ValueError(f"box_label must be an integer tensor of class indices, got {box_label.dtype}")
     if not base_pose.is_floating_point():
         raise ValueError(f"base_pose must be a floating-point tensor, got {base_pose.dtype}")
+
+
+def _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid):
     if not bool(torch.isfinite(base_pose).all()):
         bad = (~torch.isfinite(base_pose)).any(-1).nonzero().flatten()[:8].tolist()
         raise ValueError(f"base_pose holds NaN or inf values (envs {bad})")
@@ -213,15 +218,27 @@ def sample_map_layers(
         ValueError: mismatched shapes, a non-bool ``box_valid``, non-finite poses, or a valid
             box that is non-finite, inverted or of negative height.
     """
-    _check_obstacles(base_pose, boxes, box_height, box_cost, box_valid, box_label)
+    _check_obstacle_shapes(base_pose, boxes, box_height, box_cost, box_valid, box_label)
     n, k = box_valid.shape
     nx, ny = grid.shape
     dtype, device = base_pose.dtype, base_pose.device
+    # The values are checked in the pose's dtype: a float64 box beyond float32's range is refused.
     boxes = boxes.to(dtype)
     box_height = box_height.to(dtype)
     box_cost = box_cost.to(dtype)
+    compiled = native.applies(base_pose, boxes, box_height, box_cost)
+    if not compiled:
+        _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid)
 
     cos, sin = torch.cos(base_pose[:, 2:3]), torch.sin(base_pose[:, 2:3])
+    if compiled:  # the same numbers, compiled; the kernel checks the values as it goes
+        xs, ys = grid.axes(dtype, device)
+        layers = native.map_layers(cos, sin, base_pose, boxes, box_height, box_cost, box_valid, box_label,
+                                   xs, ys, grid.x_min, grid.y_min, grid.resolution, _WINDOW_SLACK)
+        if layers is None:  # a value the kernel refused: the same error as the PyTorch path's
+            _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid)
+            raise AssertionError("the native kernel refused values that the PyTorch check accepts")
+        return MapLayers(*layers)
     cell_wx, cell_wy = (w.reshape(-1) for w in cell_world_xy(base_pose, grid, cos, sin))
 
     i0, ni, j0, nj = box_windows(base_pose, boxes, grid, cos, sin)

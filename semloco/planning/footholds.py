@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import torch
 
+from semloco import native
 from semloco.geometry import (
     MAP_RESOLUTION,
     MAP_SHAPE,
@@ -594,7 +595,10 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
             return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
                                           dilation, grid_size, resolution)
         per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
-    collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
+    if method == "culled" and native.applies(centre, flat_boxes):  # the same masks, compiled
+        collision = native.culled_collisions(centre, c, s, flat_boxes, valid, dilation, grid_size, resolution)
+    else:
+        collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
     blocked = (None if swing is None else
                _swing_blocked(centre, c, s, table.offsets, swing, flat_boxes, valid, batch, foot_radius))
     unreachable = _vetoes(raibert, table, reach, vetoed, batch)

@@ -1,0 +1,100 @@
+"""The optional compiled kernels (semloco.native) against the PyTorch code, on one real step.
+
+    python benchmarks/native_kernels.py                              # the cpu preset's stage-1 task env, N = 256
+    python benchmarks/native_kernels.py --set task.map_source=sensor  # maps with class labels
+    SEMLOCO_NATIVE=0 python benchmarks/train_throughput.py            # training without them, to compare
+
+One step of the task env is captured after 10 warm-up steps of an open-loop trot: the arguments
+of its ``sample_map_layers`` and ``search_footholds`` calls. Each is then run with the kernels off
+(PyTorch) and on (numba), the results compared bit for bit (the script stops if they differ), and
+timed: thread CPU ms per call, median of interleaved calls, and the ratio native ÷ PyTorch. The
+planner's culled collision test, the part of its search that the kernel replaces, is also timed
+alone. Needs numba (``pip install -c constraints.txt -e ".[native]"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from _common import add_task_env_arguments, capture_step, interleaved_thread_ms, load_average, machine, task_from_arguments
+from semloco import native
+from semloco.perception import sample_map_layers
+from semloco.planning import footholds, search_footholds
+from semloco.rl.task import make_env
+
+
+def switched(flag: bool, fn):
+    """``fn`` run with the kernels on (``True``) or off."""
+    def call():
+        with native.use(flag):
+            return fn()
+    return call
+
+
+def compare(name: str, fn, reps: int) -> None:
+    """Check that ``fn`` gives the same tensors both ways, then print both timings and their ratio."""
+    off, on = switched(False, fn), switched(True, fn)
+    t = time.perf_counter()
+    compiled = on()
+    first_s = time.perf_counter() - t
+    reference = off()
+    pairs = [(a, b) for a, b in zip(reference, compiled) if a is not None or b is not None]
+    if not all(isinstance(a, torch.Tensor) and torch.equal(a, b) for a, b in pairs):
+        raise SystemExit(f"{name}: the native kernel's results differ from PyTorch's")
+    ms = interleaved_thread_ms({"torch": off, "native": on}, reps)
+    print(f"{name:<44} {ms['torch']:>8.2f} {ms['native']:>8.2f} {ms['native'] / ms['torch']:>7.2f}"
+          f"   (first call {first_s:.2f} s; the same {len(pairs)} tensors bit for bit)")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_task_env_arguments(p)
+    p.add_argument("--reps", type=int, default=30, help="interleaved calls per timing (median)")
+    a = p.parse_args()
+    if a.reps < 1:
+        p.error("--reps must be >= 1")
+    if not native.available():
+        raise SystemExit("numba is not installed: pip install -c constraints.txt -e '.[native]'")
+    torch.set_num_threads(1)
+    _, task = task_from_arguments(a)
+    env = make_env(task)
+    try:
+        with native.use(False):
+            (pose, boxes, height, cost, valid, label, grid), search = capture_step(env, task.env.num_envs)
+    finally:
+        env.close()
+    import numba
+
+    print(f"machine: {machine()}; numba {numba.__version__}; load average {load_average()}")
+    print(f"preset {a.preset}, stage {a.stage + 1}, N = {valid.shape[0]}, K = {valid.shape[1]} slots, "
+          f"{int(valid.sum()) / valid.shape[0]:.1f} valid per env, grid {grid.shape}"
+          + (", with class labels" if label is not None else ""))
+    print(f"{'thread CPU ms per call (median)':<44} {'PyTorch':>8} {'native':>8} {'ratio':>7}")
+    compare("sample_map_layers", lambda: sample_map_layers(pose, boxes, height, cost, valid, label, grid), a.reps)
+    if search is None:
+        print("the planner did not search this step: no planner rows")
+        return
+    args, kwargs = search
+    culled = {**kwargs, "method": "culled"}
+    compare("search_footholds (culled)", lambda: search_footholds(*args, **culled), a.reps)
+    # The collision test alone: the arguments search_footholds hands it.
+    raibert_xy, base_pose, boxes_, box_valid = args[:4]
+    raibert = raibert_xy.reshape(-1, 4, 2)
+    leg_pose = footholds._per_leg_pose("base_pose", base_pose.to(raibert.dtype), raibert_xy.shape[:-2])
+    centre, c, s = footholds._grid_world(leg_pose, raibert)
+    flat = (centre, c, s, boxes_.reshape(raibert.shape[0], -1, 4), box_valid.reshape(raibert.shape[0], -1),
+            kwargs["foot_radius"] + kwargs["margin"], kwargs["grid_size"], kwargs["resolution"])
+    mask = footholds._culled_box_collisions(*flat)
+    if not torch.equal(mask, native.culled_collisions(*flat)):
+        raise SystemExit("the culled collision test: the native kernel's masks differ from PyTorch's")
+    ms = interleaved_thread_ms({"torch": lambda: footholds._culled_box_collisions(*flat),
+                                "native": lambda: native.culled_collisions(*flat)}, a.reps)
+    print(f"{'  of which the culled collision test':<44} {ms['torch']:>8.2f} {ms['native']:>8.2f} "
+          f"{ms['native'] / ms['torch']:>7.2f}   ({int(mask.sum()):,} colliding candidates, the same masks)")
+
+
+if __name__ == "__main__":
+    main()
