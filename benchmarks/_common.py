@@ -21,7 +21,11 @@ def machine() -> str:
                     break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch threads"
+    from semloco import native
+
+    kernels = "on" if native.enabled() else "off"
+    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch threads, "
+            f"semloco.native kernels {kernels}")
 
 
 def load_average(fields: int = 3) -> str:

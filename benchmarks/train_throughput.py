@@ -48,7 +48,6 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from _common import load_average, machine, stepping_action, time_forward, time_method
-from semloco import native
 from semloco.envs import Go2Env
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
@@ -456,7 +455,6 @@ def main():
     print(f"preset {a.preset}, stage {cfg.stages[a.stage].name}, N = {n}, density {task.env.density}, "
           f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} "
           f"{cfg.networks.map_channels if cfg.networks.map_encoder == 'cnn' else 'linear map encoder'}, "
-          f"native kernels {'on' if native.enabled() else 'off (SEMLOCO_NATIVE=0 or no numba)'}, "
           f"load average {load_average()}")
 
     bare = Go2Env(task.env)
