@@ -1,8 +1,9 @@
-"""Optional compiled kernels for the two busiest per-step loops of a CPU run.
+"""Optional compiled kernels for the busiest per-step loops of a CPU run.
 
-The ground-truth maps (:func:`semloco.perception.sample_map_layers`) and the planner's culled
-collision test (:func:`semloco.planning.search_footholds`, ``method="culled"``) are, in PyTorch,
-a few hundred small operations over ragged (box, cell) and (leg, box, row) lists. Written as plain
+The ground-truth maps (:func:`semloco.perception.sample_map_layers`), the planner's culled
+collision test (:func:`semloco.planning.search_footholds`, ``method="culled"``) and its ranking of
+the candidates are, in PyTorch, a few hundred small operations over ragged (box, cell) and
+(leg, box, row) lists and ``[B, 4, M·M]`` candidate tables. Written as plain
 loops and compiled by `numba <https://numba.pydata.org>`_, they do the same float arithmetic in the
 same order, so they give the same numbers **bit for bit** (``tests/test_native.py`` checks this on
 random scenes), in about a quarter of the time on a CPU (``benchmarks/native_kernels.py``).
@@ -116,6 +117,21 @@ def culled_collisions(centre: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
     along = torch.arange(m, dtype=dtype) * resolution - half
     _kernels().culled(_array(centre), _array(cos), _array(sin), _array(boxes), _array(valid), m,
                       params.numpy(), along.numpy(), out.numpy())
+    return out
+
+
+def least_keys(collision: torch.Tensor, key_free: torch.Tensor, key_delta: torch.Tensor, outcomes: int,
+               unreachable: torch.Tensor | None, blocked: torch.Tensor | None) -> torch.Tensor:
+    """The ranking step of the planner's search (``semloco.planning.footholds._select``): per leg,
+    ``[B, 4]`` int64, the least key ``key_free + collides·key_delta + tier·outcomes`` over its
+    candidates, where the tier counts 2 for a collision, 1 for a blocked swing and 4 for an
+    unreachable candidate. ``collision``, ``unreachable``, ``blocked`` ``[B, 4, C]`` bool (the last
+    two may be ``None``); ``key_free``, ``key_delta`` ``[4, C]`` int."""
+    none = torch.zeros(1, 1, 1, dtype=torch.bool)
+    out = torch.empty(collision.shape[:2], dtype=torch.int64)
+    _kernels().least(_array(collision), _array(key_free.long()), _array(key_delta.long()), outcomes,
+                     _array(none if unreachable is None else unreachable), unreachable is not None,
+                     _array(none if blocked is None else blocked), blocked is not None, out.numpy())
     return out
 
 
@@ -239,9 +255,25 @@ def _kernels():
                         covering += diff[j]
                         out[env, leg, row * m + j] = covering > 0
 
+    @jit
+    def least(collision, key_free, key_delta, outcomes, unreachable, has_unreachable, blocked, has_blocked, out):
+        for env in range(collision.shape[0]):
+            for leg in range(collision.shape[1]):
+                best = np.iinfo(np.int64).max
+                for g in range(collision.shape[2]):
+                    key = key_free[leg, g]
+                    if collision[env, leg, g]:
+                        key += key_delta[leg, g] + 2 * outcomes
+                    if has_blocked and blocked[env, leg, g]:
+                        key += outcomes
+                    if has_unreachable and unreachable[env, leg, g]:
+                        key += 4 * outcomes
+                    best = min(best, key)
+                out[env, leg] = best
+
     class Kernels:
         pass
 
     kernels = Kernels()
-    kernels.raster, kernels.culled = raster, culled
+    kernels.raster, kernels.culled, kernels.least = raster, culled, least
     return kernels

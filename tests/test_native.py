@@ -10,7 +10,7 @@ import torch
 
 import semloco.native as native
 from semloco.perception import DEFAULT_GRID, sample_map_layers
-from semloco.planning import search_footholds
+from semloco.planning import SwingCheck, search_footholds, search_footholds_on_map
 from semloco.planning.footholds import _culled_box_collisions
 
 needs_numba = pytest.mark.skipif(not native.available(), reason="numba is not installed (pip install '.[native]')")
@@ -115,12 +115,35 @@ def test_culled_collisions_bit_identical(dtype):
 
 
 @needs_numba
-def test_search_footholds_same_targets():
-    pose, boxes, _, _, valid, _ = clutter(4, n=96, k=40)
+@pytest.mark.parametrize("method", ["culled", "dense"])
+def test_search_footholds_same_targets(method):
+    """Whole searches (the collision test and the ranking), plain, with a reachability veto and
+    with a swing veto: the same targets, costs and safe flags."""
+    n = 96
+    pose, boxes, height, _, valid, _ = clutter(4, n=n, k=40)
     boxes = boxes * 0.5  # nearer the feet: many candidates collide
-    raibert = torch.tensor([[0.25, 0.15], [0.25, -0.15], [-0.2, 0.15], [-0.2, -0.15]]).expand(96, 4, 2)
-    reference, compiled = both_paths(search_footholds, raibert, pose, boxes, valid, method="culled")
-    assert int((reference.target != raibert).any(-1).sum()) > 20  # the search moved feet
+    raibert = torch.tensor([[0.25, 0.15], [0.25, -0.15], [-0.2, 0.15], [-0.2, -0.15]]).expand(n, 4, 2)
+    g = torch.Generator().manual_seed(7)
+    vetoed = torch.rand(n, 4, 13 * 13, generator=g) < 0.97  # leaves some legs no free reachable candidate
+    start = pose[:, None, :2] + torch.rand(n, 4, 2, generator=g) * 0.2 - 0.1
+    swing = SwingCheck(start, height, step_height=0.05)
+    unsafe = 0
+    for extra in ({}, {"vetoed": vetoed}, {"swing": swing}, {"vetoed": vetoed, "swing": swing}):
+        reference, compiled = both_paths(search_footholds, raibert, pose, boxes, valid, method=method, **extra)
+        assert int((reference.target != raibert).any(-1).sum()) > 20  # the search moved feet
+        unsafe += int((~reference.safe).sum())
+        for a, b in zip(reference, compiled):
+            assert torch.equal(a, b)
+    assert unsafe > 10  # the tiers after the free one were chosen too
+
+
+@needs_numba
+def test_search_on_map_same_targets():
+    pose, boxes, height, cost, valid, _ = clutter(8, n=48, k=40)
+    cost_map = sample_map_layers(pose, boxes, height, cost, valid).cost
+    raibert = torch.tensor([[0.25, 0.15], [0.25, -0.15], [-0.2, 0.15], [-0.2, -0.15]]).expand(48, 4, 2)
+    reference, compiled = both_paths(search_footholds_on_map, raibert, cost_map, threshold=0.3)
+    assert 0 < int(reference.safe.sum()) < reference.safe.numel()
     for a, b in zip(reference, compiled):
         assert torch.equal(a, b)
 

@@ -416,14 +416,17 @@ def _select(raibert: torch.Tensor, table: _CandidateTable, collision: torch.Tens
     after every reachable one. A blocked or unreachable choice costs ``w_collision`` more than its
     J, and only a first-tier choice is safe."""
     outcomes = 2 * table.offsets.shape[0]
-    tier = 2 * collision.to(torch.int32)
-    if blocked is not None:
-        tier = tier + blocked.to(torch.int32)
-    if unreachable is not None:
-        tier = tier + 4 * unreachable.to(torch.int32)
-    key = collision * table.key_delta + table.key_free + tier * outcomes            # [B, 4, C]
+    if native.applies(collision):  # the same integer keys, compiled
+        raw = native.least_keys(collision, table.key_free, table.key_delta, outcomes, unreachable, blocked)
+    else:
+        tier = 2 * collision.to(torch.int32)
+        if blocked is not None:
+            tier = tier + blocked.to(torch.int32)
+        if unreachable is not None:
+            tier = tier + 4 * unreachable.to(torch.int32)
+        key = collision * table.key_delta + table.key_free + tier * outcomes        # [B, 4, C]
+        raw = key.amin(dim=-1)                                                    # [B, 4]
     leg_start = torch.arange(0, NUM_LEGS * outcomes, outcomes, device=raibert.device)
-    raw = key.amin(dim=-1)                                                        # [B, 4]
     best = (raw % outcomes + leg_start).view(-1)                                  # [B·4]
     chosen_tier = (raw // outcomes).view(-1)
     flagged = (chosen_tier % 2 == 1) | (chosen_tier >= 4)                         # blocked or out of reach
