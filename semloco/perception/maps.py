@@ -15,7 +15,8 @@ against every box (``N × 720 × K``) each box gets the window of cell indices t
 footprint can reach; the windows are enumerated as one flat ragged list of (box, cell) pairs,
 each pair is tested exactly in the world frame, and the winners are found with
 ``scatter_reduce(amax)``. With numba installed, the same arithmetic runs as one compiled loop
-(:mod:`semloco.native`), bit for bit the same layers.
+(:mod:`semloco.native`; its twin ``semloco._native_kernels.raster``: keep the two in step), bit
+for bit the same layers.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ from semloco.geometry import MAP_RESOLUTION, MAP_SHAPE, MAP_X_RANGE, MAP_Y_RANGE
 # Cell-index slack (in cells) when computing each box's candidate window, so that a cell centre
 # lying exactly on a box edge is still tested; the exact inside test decides.
 _WINDOW_SLACK = 1e-3
+# Poses and valid boxes must lie within this distance of the world origin along x and y (m), so
+# that no sum or product of the rasterisation overflows, in float32 either.
+COORDINATE_LIMIT = 1e18
 
 
 @dataclass(frozen=True)
@@ -125,16 +129,20 @@ def _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid):
     if not bool(torch.isfinite(base_pose).all()):
         bad = (~torch.isfinite(base_pose)).any(-1).nonzero().flatten()[:8].tolist()
         raise ValueError(f"base_pose holds NaN or inf values (envs {bad})")
-    # Only valid slots must hold sensible boxes; unused slots may carry anything.
-    finite = torch.isfinite(boxes).all(-1) & torch.isfinite(box_height) & torch.isfinite(box_cost)
+    if not bool((base_pose[:, :2].abs() < COORDINATE_LIMIT).all()):
+        bad = (base_pose[:, :2].abs() >= COORDINATE_LIMIT).any(-1).nonzero().flatten()[:8].tolist()
+        raise ValueError(f"base_pose x, y must lie within ±{COORDINATE_LIMIT:g} m of the origin (envs {bad})")
+    # Only valid slots must hold sensible boxes; unused slots may carry anything. (NaN and inf
+    # fail the distance test.)
+    near = (boxes.abs() < COORDINATE_LIMIT).all(-1) & torch.isfinite(box_height) & torch.isfinite(box_cost)
     ordered = (boxes[..., 2] >= boxes[..., 0]) & (boxes[..., 3] >= boxes[..., 1])
-    bad = box_valid & ~(finite & ordered & (box_height >= 0))
+    bad = box_valid & ~(near & ordered & (box_height >= 0))
     if bool(bad.any()):
         env, slot = bad.nonzero()[0].tolist()
         raise ValueError(
-            "valid obstacles need finite boxes with x_max >= x_min, y_max >= y_min and "
-            f"box_height >= 0; env {env} slot {slot} has box {boxes[env, slot].tolist()}, "
-            f"height {float(box_height[env, slot])}, cost {float(box_cost[env, slot])}"
+            f"valid obstacles need finite boxes within ±{COORDINATE_LIMIT:g} m of the origin, with "
+            f"x_max >= x_min, y_max >= y_min and box_height >= 0; env {env} slot {slot} has box "
+            f"{boxes[env, slot].tolist()}, height {float(box_height[env, slot])}, cost {float(box_cost[env, slot])}"
         )
 
 
@@ -226,7 +234,7 @@ def sample_map_layers(
     boxes = boxes.to(dtype)
     box_height = box_height.to(dtype)
     box_cost = box_cost.to(dtype)
-    compiled = native.applies(base_pose, boxes, box_height, box_cost)
+    compiled = native.applies(base_pose, boxes, box_height, box_cost, differentiable=True)
     if not compiled:
         _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid)
 
@@ -234,7 +242,8 @@ def sample_map_layers(
     if compiled:  # the same numbers, compiled; the kernel checks the values as it goes
         xs, ys = grid.axes(dtype, device)
         layers = native.map_layers(cos, sin, base_pose, boxes, box_height, box_cost, box_valid, box_label,
-                                   xs, ys, grid.x_min, grid.y_min, grid.resolution, _WINDOW_SLACK)
+                                   xs, ys, grid.x_min, grid.y_min, grid.resolution, _WINDOW_SLACK,
+                                   COORDINATE_LIMIT)
         if layers is None:  # a value the kernel refused: the same error as the PyTorch path's
             _check_obstacle_values(base_pose, boxes, box_height, box_cost, box_valid)
             raise AssertionError("the native kernel refused values that the PyTorch check accepts")

@@ -409,7 +409,8 @@ def _per_leg_pose(name: str, pose: torch.Tensor, batch: torch.Size) -> torch.Ten
 def _select(raibert: torch.Tensor, table: _CandidateTable, collision: torch.Tensor,
             batch: torch.Size, unreachable: torch.Tensor | None = None, w_collision: float = 0.0,
             blocked: torch.Tensor | None = None) -> FootholdSearch:
-    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order.
+    """Best candidate per leg; ``raibert [B, 4, 2]``, ``collision [B, 4, C]`` bool, grid order
+    (``semloco._native_kernels.least`` is the compiled twin of the keys' minimum).
 
     Candidates rank in tiers, each tier by J and the tie-breaks: free ones, then free ones whose
     swing is ``blocked [B, 4, C]``, then colliding ones; candidates ``unreachable [B, 4, C]`` come
@@ -587,21 +588,19 @@ def search_footholds(raibert_xy: torch.Tensor, base_pose: torch.Tensor, boxes: t
         method = search_method(raibert.shape[0], flat_boxes.shape[1], grid_size)
     num_boxes = flat_boxes.shape[1]
     dilation = foot_radius + margin
-    if method == "dense":
+    if method == "culled" and native.applies(centre, flat_boxes):  # the same masks, compiled
+        collision = native.culled_collisions(centre, c, s, flat_boxes, valid, dilation, grid_size, resolution)
+    elif method == "dense":
         def collide(e):
             world = _offsets_to_world(centre[e], c[e], s[e], table.offsets)          # [b, 4, C, 2]
             hit = box_collisions(world.flatten(1, 2), flat_boxes[e], valid[e], dilation)
             return hit.view(-1, NUM_LEGS, grid_size**2)
-        per_env, budget = NUM_LEGS * grid_size**2 * num_boxes, _DENSE_CHUNK
+        collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * grid_size**2 * num_boxes, _DENSE_CHUNK)
     else:
         def collide(e):
             return _culled_box_collisions(centre[e], c[e], s[e], flat_boxes[e], valid[e],
                                           dilation, grid_size, resolution)
-        per_env, budget = NUM_LEGS * num_boxes, _CULLED_CHUNK
-    if method == "culled" and native.applies(centre, flat_boxes):  # the same masks, compiled
-        collision = native.culled_collisions(centre, c, s, flat_boxes, valid, dilation, grid_size, resolution)
-    else:
-        collision = _by_chunks(collide, raibert.shape[0], per_env, budget)
+        collision = _by_chunks(collide, raibert.shape[0], NUM_LEGS * num_boxes, _CULLED_CHUNK)
     blocked = (None if swing is None else
                _swing_blocked(centre, c, s, table.offsets, swing, flat_boxes, valid, batch, foot_radius))
     unreachable = _vetoes(raibert, table, reach, vetoed, batch)
@@ -673,6 +672,8 @@ def _culled_box_collisions(centre, c, s, boxes, valid, foot_radius, grid_size, r
        ``j`` inside the box form one interval, found in O(1) from the x and y slab constraints.
     3. Scatter the intervals into a per-row difference array; its running sum counts the boxes
        covering each candidate.
+
+    ``semloco._native_kernels.culled`` is the compiled twin: keep the two in step.
     """
     num_batch, num_boxes = boxes.shape[:2]
     m = grid_size
@@ -711,14 +712,14 @@ def _culled_box_collisions(centre, c, s, boxes, valid, foot_radius, grid_size, r
 def _slab_interval(origin, low, high, step):
     """Real interval ``[lower, upper]`` of ``j`` with ``low <= origin + j·step <= high``
     (empty when lower > upper); ``origin [P, M]``, the rest ``[P, 1]``."""
-    inverse = 1.0 / step                                   # ±inf where step == 0
+    inverse = 1.0 / step                      # ±inf where step == 0 (or is below ~1e-38)
     t_low = (low - origin) * inverse
     t_high = (high - origin) * inverse
     lower, upper = torch.minimum(t_low, t_high), torch.maximum(t_low, t_high)
-    flat = step == 0
+    flat = ~torch.isfinite(inverse)
     if bool(flat.any()):
-        # The row runs parallel to the slab: inside for every j or for none (0·inf gave NaN
-        # on an exact boundary).
+        # The row runs parallel to the slab (to rounding): inside for every j or for none (0·inf
+        # gave NaN on an exact boundary). semloco._native_kernels.slab is the compiled twin.
         inside = flat & (origin >= low) & (origin <= high)
         outside = flat & ~inside
         lower = lower.masked_fill(inside, -torch.inf).masked_fill(outside, torch.inf)
