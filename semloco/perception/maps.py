@@ -224,7 +224,8 @@ def sample_map_layers(
 
     Raises:
         ValueError: mismatched shapes, a non-bool ``box_valid``, non-finite poses, or a valid
-            box that is non-finite, inverted or of negative height.
+            box that is non-finite, inverted or of negative height; poses and valid boxes more
+            than :data:`COORDINATE_LIMIT` (1e18 m) from the origin.
     """
     _check_obstacle_shapes(base_pose, boxes, box_height, box_cost, box_valid, box_label)
     n, k = box_valid.shape
