@@ -151,8 +151,9 @@ def culled_collisions(centre: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
     # In the order of _native_kernels.GRID_DILATION … GRID_PAD.
     params = torch.tensor([dilation, resolution, half, 1e-5], dtype=dtype)
     along = torch.arange(m, dtype=dtype) * resolution - half
-    if not _kernels().culled(_array(centre), _array(cos), _array(sin), _array(boxes), _array(valid), m,
-                    params.numpy(), along.numpy(), out.numpy()):
+    accepted = _kernels().culled(_array(centre), _array(cos), _array(sin), _array(boxes), _array(valid), m,
+                                 params.numpy(), along.numpy(), out.numpy())
+    if not accepted:  # a guard: the PyTorch path would index with the NaN
         raise ValueError("the planner's collision test met a NaN interval: poses or boxes too far from "
                          "the origin for the dtype's range")
     return out
