@@ -265,14 +265,21 @@ def run_python(code: str, **env) -> str:
 
 
 def test_environment_variable():
-    code = "import semloco.native as n; print(n.enabled())"
-    assert run_python(code, SEMLOCO_NATIVE="0") == "False"
-    assert run_python(code, SEMLOCO_NATIVE="off") == "False"
-    assert run_python(code, SEMLOCO_NATIVE="1") == str(native.available())
-    warned = "import warnings, semloco.native as n; print(n.enabled())"
-    out = subprocess.run([sys.executable, "-W", "error", "-c", warned], env={**os.environ, "SEMLOCO_NATIVE": "maybe"},
-                         capture_output=True, text=True)
-    assert out.returncode != 0 and "SEMLOCO_NATIVE='maybe'" in out.stderr
+    """SEMLOCO_NATIVE is read at import: off for 0/off, on for 1, on with a warning otherwise
+    (one fresh process, the module reloaded for each value)."""
+    code = (
+        "import importlib, os, warnings\n"
+        "import semloco.native as n\n"
+        "for value in ('0', 'off', '1', 'maybe'):\n"
+        "    os.environ['SEMLOCO_NATIVE'] = value\n"
+        "    with warnings.catch_warnings(record=True) as caught:\n"
+        "        warnings.simplefilter('always')\n"
+        "        importlib.reload(n)\n"
+        "    print(value, n.enabled(), any('SEMLOCO_NATIVE' in str(w.message) for w in caught))"
+    )
+    lines = run_python(code).splitlines()
+    on = str(native.available())
+    assert lines == ["0 False False", "off False False", f"1 {on} False", f"maybe {on} True"]
 
 
 @needs_numba
