@@ -101,7 +101,7 @@ def test_map_layers_bit_identical(seed, dtype):
             assert edge_pairs(pose, boxes, valid, grid) >= 20  # cell centres on box edges
         # the cells of the four copies of one box: the label decided among equal tops and costs
         assert bool(((reference.label == 6) & (reference.height == height[0, 10])).any())
-        assert not bool((reference.label == 9).any()) and bool((reference.label < 0).sum() == 0)
+        assert not bool((reference.label == 9).any()) and not bool((reference.label < 0).any())
         for name in ("height", "cost", "label"):
             assert same_bits(getattr(reference, name), getattr(compiled, name)), name
         unlabelled = both_paths(sample_map_layers, pose, boxes, height, cost, valid, None, grid)
