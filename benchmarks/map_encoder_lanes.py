@@ -5,19 +5,22 @@
 
 Needs numba (the ``native`` extra). A measurement, not part of semloco: oneDNN computes a
 convolution in blocks of 16 channels, and the encoder's 2 → 4 → 8 channels fill a quarter of them
-or less (``map_encoder_layers.py``: the first layer runs at 2–3 G multiply-adds/s). Here a batch of
+or less (``map_encoder_layers.py``: the first layer runs at 2–3.3 G multiply-adds/s). Here a batch of
 B maps is held as ``[K, R, LANES]`` instead: K = ⌈B / LANES⌉ chunks of ``LANES`` samples, row ``r``
 one (channel, row, column) cell of a zero-padded grid, its samples contiguous. A stride-2 3×3
 convolution of padding 1 then reads nine whole input rows and writes one output row per cell,
 vectorised over the samples, with no bounds to test: a layer's ``H × W`` input is held in
 ``(2·Ho + 1) × (2·Wo + 1)`` rows per channel (``Ho = ⌈H / 2⌉``), the cells at ``1 … H``, ``1 … W``.
-The kernels (forward, weight and bias gradient, input gradient, the two layout changes) go into a
-``torch.autograd.Function``; the ELUs and the linear head stay PyTorch's, on the same layout.
+The convolution kernels (forward, weight and bias gradient, input gradient) go into a
+``torch.autograd.Function``; the maps' change of layout is a kernel before it (the maps get no
+gradient), and the ELUs and the linear head stay PyTorch's, on the same layout.
 
-Prints the largest difference from :class:`semloco.rl.networks.MapEncoder` in float64 (forward and
-every parameter's gradient), then thread CPU ms per call on one torch thread, median of ``--reps``
-calls interleaved round by round: the whole encoder each way, forward alone and forward + backward,
-and each kernel beside the oneDNN call it replaces.
+Prints the largest difference from :class:`semloco.rl.networks.MapEncoder` in float64 and in
+float32 (forward and every parameter's gradient), then thread CPU ms per call on one torch thread,
+median of ``--reps`` calls interleaved round by round: the whole encoder each way, forward alone
+and forward + backward, and the first layer's kernels beside the oneDNN calls they replace. Those
+kernel rows write into buffers allocated once (inside the encoder each layer allocates and zeroes
+its output on every call, and the oneDNN rows allocate theirs), so they time the arithmetic alone.
 """
 
 from __future__ import annotations
@@ -36,8 +39,7 @@ from semloco.geometry import MAP_SHAPE
 from semloco.rl.config import preset
 from semloco.rl.networks import MapEncoder, NetworkConfig
 
-# Samples per chunk: eight 8-float vectors. 16 and 32 were slower per call; 128 and 256 within
-# ±30 % of 64 from run to run.
+# Samples per chunk: eight 8-float vectors (the width numba's compiler gives these loops here).
 LANES = 64
 
 # contract: fused multiply-adds. Deterministic for a given machine code, not the float order of
@@ -59,28 +61,6 @@ def to_lanes(x, out, hp, wp):
                 for s in range(width):
                     for lane in range(lanes):
                         out[k, row + s, lane] = x[b0 + lane, c, r, s]
-
-
-@_jit
-def from_lanes(y, n, out):
-    """``y [K, F, LANES]`` → ``out [n, F]`` (the first ``n`` samples)."""
-    features = y.shape[1]
-    for b in range(n):
-        k = b // LANES
-        lane = b - k * LANES
-        for f in range(features):
-            out[b, f] = y[k, f, lane]
-
-
-@_jit
-def into_lanes(g, out):
-    """``g [n, F]`` → ``out [K, F, LANES]`` (zeros on entry): :func:`from_lanes` transposed."""
-    n, features = g.shape
-    for b in range(n):
-        k = b // LANES
-        lane = b - k * LANES
-        for f in range(features):
-            out[k, f, lane] = g[b, f]
 
 
 @_jit
@@ -209,12 +189,16 @@ def padded(n: int) -> int:
 
 
 def lanes_encoder(encoder: MapEncoder, maps: torch.Tensor) -> torch.Tensor:
-    """``encoder(maps)`` (``[B, 2, H, W]`` → ``[B, features]``) computed on the lane layout."""
+    """``encoder(maps)`` (``[B, 2, H, W]`` → ``[B, features]``) computed on the lane layout (the
+    maps get no gradient). ``encoder``: a :class:`MapEncoder`, stride-2 3×3 convolutions of
+    padding 1 with ELUs, then ``Flatten``, ``Linear``, ELU."""
+    convs = [m for m in encoder.conv if isinstance(m, torch.nn.Conv2d)]
+    if not all(c.kernel_size == (3, 3) and c.stride == (2, 2) and c.padding == (1, 1) for c in convs):
+        raise ValueError("the kernels compute stride-2 3×3 convolutions of padding 1 only")
     n, h, w = maps.shape[0], *maps.shape[-2:]
     hp, wp = padded(h), padded(w)
     x = maps.new_zeros(math.ceil(n / LANES), maps.shape[1] * hp * wp, LANES)
-    to_lanes(maps.contiguous().numpy(), x.numpy(), hp, wp)
-    convs = [m for m in encoder.conv if isinstance(m, torch.nn.Conv2d)]
+    to_lanes(maps.detach().contiguous().numpy(), x.numpy(), hp, wp)
     for k, conv in enumerate(convs):
         ho, wo = math.ceil(h / 2), math.ceil(w / 2)
         last = k == len(convs) - 1
@@ -226,12 +210,12 @@ def lanes_encoder(encoder: MapEncoder, maps: torch.Tensor) -> torch.Tensor:
     return F.elu(y.transpose(1, 2).reshape(-1, y.shape[1])[:n])
 
 
-def check(encoder: MapEncoder, maps: torch.Tensor) -> tuple[float, float]:
-    """Largest difference from ``encoder`` in float64: of the output, and of any gradient relative
-    to its largest entry."""
-    enc64, maps64 = copy.deepcopy(encoder).double(), maps.double()
-    ref, got = enc64(maps64), lanes_encoder(enc64, maps64)
-    params = list(enc64.parameters())
+def check(encoder: MapEncoder, maps: torch.Tensor, dtype: torch.dtype) -> tuple[float, float]:
+    """Largest difference from ``encoder`` in ``dtype``: of the output, and of any gradient
+    relative to its largest entry."""
+    net, maps = copy.deepcopy(encoder).to(dtype), maps.to(dtype)
+    ref, got = net(maps), lanes_encoder(net, maps)
+    params = list(net.parameters())
     g_ref = torch.autograd.grad(ref.square().sum(), params)
     g_got = torch.autograd.grad(got.square().sum(), params)
     grads = max(float((a - b).abs().max() / a.abs().max()) for a, b in zip(g_ref, g_got))
@@ -254,9 +238,10 @@ def main():
     print(f"machine: {machine()}; numba {numba.__version__}; load average {load_average()}")
     print(f"map encoder: channels {networks.map_channels}, {networks.map_features} features; minibatch {a.batch}; "
           f"{LANES} lanes")
-    out_diff, grad_diff = check(encoder, maps[:300])
-    print(f"float64, lanes against MapEncoder: output within {out_diff:.1e}, gradients within {grad_diff:.1e} "
-          "(relative to each gradient's largest entry)")
+    for dtype in (torch.float64, torch.float32):  # 300 samples: a partial last chunk
+        out_diff, grad_diff = check(encoder, maps[:300], dtype)
+        print(f"{str(dtype)[6:]}, lanes against MapEncoder: output within {out_diff:.1e}, gradients within "
+              f"{grad_diff:.1e} (relative to each gradient's largest entry)")
 
     def forward(fn):
         def call():
