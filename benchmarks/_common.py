@@ -164,3 +164,25 @@ def capture_step(env, n: int) -> tuple[tuple, tuple]:
     if not maps_args:
         raise SystemExit("the task env's TerrainMaps did not rasterise this step")
     return maps_args[-1], (search_args[-1] if search_args else None)
+
+
+def network_minibatch_arguments(doc: str):
+    """Parse ``--networks preset|paper``, ``--batch`` and ``--reps`` for a benchmark that times the
+    networks on one minibatch; set one torch thread (the cpu presets') and seed 0. Returns the
+    arguments and the :class:`~semloco.rl.networks.NetworkConfig` they name."""
+    import argparse
+
+    from semloco.rl.config import preset
+    from semloco.rl.networks import NetworkConfig
+
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--networks", choices=("preset", "paper"), default="preset",
+                   help="the cpu preset's networks or the paper's sizes")
+    p.add_argument("--batch", type=int, default=1536, help="minibatch size (the cpu preset's)")
+    p.add_argument("--reps", type=int, default=15)
+    a = p.parse_args()
+    if a.reps < 1 or a.batch < 1:
+        p.error("--reps and --batch must be >= 1")
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    return a, (preset("cpu").networks if a.networks == "preset" else NetworkConfig())

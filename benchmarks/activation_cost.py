@@ -14,17 +14,15 @@ changes what the networks learn, which this does not measure.
 
 from __future__ import annotations
 
-import argparse
 import copy
 
 import torch
 from torch import nn
 
-from _common import interleaved_thread_ms, load_average, machine
+from _common import interleaved_thread_ms, load_average, machine, network_minibatch_arguments
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
-from semloco.rl.config import preset
-from semloco.rl.networks import Actor, Critic, NetworkConfig
+from semloco.rl.networks import Actor, Critic
 
 ACTIVATIONS = {"ELU (kept)": nn.ELU, "ReLU": nn.ReLU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU}
 
@@ -40,16 +38,7 @@ def with_activation(module: nn.Module, activation: type[nn.Module]) -> nn.Module
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--networks", choices=("preset", "paper"), default="preset")
-    p.add_argument("--batch", type=int, default=1536, help="minibatch size (the cpu preset's)")
-    p.add_argument("--reps", type=int, default=15)
-    a = p.parse_args()
-    if a.reps < 1 or a.batch < 1:
-        p.error("--reps and --batch must be >= 1")
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    config = preset("cpu").networks if a.networks == "preset" else NetworkConfig()
+    a, config = network_minibatch_arguments(__doc__)
     actor, critic = Actor(config), Critic(config)
     n = a.batch
     command, behaviour = torch.randn(n, 3), torch.randn(n, 13)

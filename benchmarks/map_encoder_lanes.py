@@ -25,7 +25,6 @@ its output on every call, and the oneDNN rows allocate theirs), so they time the
 
 from __future__ import annotations
 
-import argparse
 import copy
 import math
 
@@ -34,10 +33,9 @@ import torch
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
-from _common import interleaved_thread_ms, load_average, machine
+from _common import interleaved_thread_ms, load_average, machine, network_minibatch_arguments
 from semloco.geometry import MAP_SHAPE
-from semloco.rl.config import preset
-from semloco.rl.networks import MapEncoder, NetworkConfig
+from semloco.rl.networks import MapEncoder
 
 # Samples per chunk: eight 8-float vectors (the width numba's compiler gives these loops here).
 LANES = 64
@@ -223,16 +221,7 @@ def check(encoder: MapEncoder, maps: torch.Tensor, dtype: torch.dtype) -> tuple[
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--networks", choices=("preset", "paper"), default="preset")
-    p.add_argument("--batch", type=int, default=1536, help="minibatch size (the cpu preset's)")
-    p.add_argument("--reps", type=int, default=15)
-    a = p.parse_args()
-    if a.reps < 1 or a.batch < 1:
-        p.error("--reps and --batch must be >= 1")
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    networks = preset("cpu").networks if a.networks == "preset" else NetworkConfig()
+    a, networks = network_minibatch_arguments(__doc__)
     encoder = MapEncoder(networks.map_channels, networks.map_features)
     maps = torch.randn(a.batch, 2, *MAP_SHAPE)
     print(f"machine: {machine()}; numba {numba.__version__}; load average {load_average()}")
