@@ -97,3 +97,38 @@ def test_the_linear_map_encoder_weighs_every_cell_of_both_maps():
     assert isinstance(critic.encoder, LinearMapEncoder) and isinstance(Actor(NetworkConfig(map_features=4)).encoder, MapEncoder)
     with pytest.raises(ValueError, match="critic_map_encoder"):
         NetworkConfig(critic_map_encoder="linear", critic_map_features="actor")
+
+
+@pytest.mark.parametrize("name, module", [("relu", torch.nn.ReLU), ("silu", torch.nn.SiLU)])
+@pytest.mark.parametrize("encoder", ["cnn", "linear"])
+def test_the_activation_option_reaches_every_hidden_layer(name, module, encoder):
+    from semloco.rl.networks import Critic
+
+    cfg = NetworkConfig(actor_hidden=(8, 8), critic_hidden=(8,), estimator_hidden=(8,), map_channels=(2, 2),
+                        map_features=4, map_encoder=encoder, activation=name)
+    actor, critic = Actor(cfg), Critic(cfg)
+    for net in (actor, critic):
+        kinds = [type(m) for m in net.modules() if not list(m.children())]
+        assert torch.nn.ELU not in kinds
+        linear_or_conv = sum(k in (torch.nn.Linear, torch.nn.Conv2d) for k in kinds)
+        # every layer but each MLP's output layer is followed by the activation
+        outputs = 2 if net is actor else 1
+        assert kinds.count(module) == linear_or_conv - outputs
+    # the same parameters as the default config's networks: a checkpoint loads into either
+    default = Actor(NetworkConfig(actor_hidden=(8, 8), critic_hidden=(8,), estimator_hidden=(8,), map_channels=(2, 2),
+                                  map_features=4, map_encoder=encoder))
+    assert actor.state_dict().keys() == default.state_dict().keys()
+    actor.load_state_dict(default.state_dict())
+    # the encoder computed by hand with the loaded weights and the activation's function
+    act = {"relu": F.relu, "silu": F.silu}[name]
+    maps = torch.randn(3, 2, 30, 24)
+    x = maps
+    if encoder == "cnn":
+        for conv in (m for m in default.encoder.conv if isinstance(m, torch.nn.Conv2d)):
+            x = act(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
+    head = [m for m in default.encoder.head if isinstance(m, torch.nn.Linear)][0]
+    expected = act(F.linear(x.flatten(1), head.weight, head.bias))
+    with torch.no_grad():
+        torch.testing.assert_close(actor.encoder(maps), expected)
+    with pytest.raises(ValueError, match="activation"):
+        NetworkConfig(activation="tanh")

@@ -11,6 +11,7 @@ the paper's network).
 
 The estimator is trained by regression on the true velocity (``lin_vel_target``); the policy
 gradient does not flow into it (v̂ is detached), as on the robot it is just another sensor.
+``NetworkConfig.activation`` puts ReLU or SiLU in place of every ELU (same parameters).
 """
 
 from __future__ import annotations
@@ -57,6 +58,10 @@ class NetworkConfig:
     foothold_inputs: bool = False
     """The actor also reads ``obs_footholds`` (each foot's target relative to it, the safe flags),
     appended to O_t's vector part; the task's ``ObservationConfig(footholds=True)`` writes it."""
+    activation: str = "elu"
+    """Every hidden layer's activation: ``"elu"`` (the paper's), ``"relu"`` or ``"silu"``. On a
+    CPU ReLU makes the actor's and critic's forward + backward 8 % cheaper for the cpu networks
+    (``benchmarks/activation_cost.py``); what it does to learning: README, learning-speed table."""
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
@@ -71,12 +76,19 @@ class NetworkConfig:
             raise ValueError(f"map_encoder: {self.map_encoder!r} is not 'cnn' or 'linear'")
         if self.critic_map_encoder not in (None, "cnn", "linear"):
             raise ValueError(f"critic_map_encoder: {self.critic_map_encoder!r} is not None, 'cnn' or 'linear'")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation: {self.activation!r} is not one of {', '.join(map(repr, ACTIVATIONS))}")
 
 
-def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0) -> nn.Sequential:
+ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "silu": nn.SiLU}
+"""The hidden layers' activations :class:`NetworkConfig` offers, by name."""
+
+
+def mlp(sizes: tuple[int, ...], out: int, last_gain: float = 1.0, activation: str = "elu") -> nn.Sequential:
+    """Linear layers ``sizes[0] → … → out`` with ``activation`` between them (orthogonal init)."""
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ELU()]
+        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
     layers.append(nn.Linear(sizes[-1], out))
     for m in layers:
         if isinstance(m, nn.Linear):
@@ -98,15 +110,16 @@ class MapEncoder(nn.Module):
     11.0 ms per minibatch of 1 536 against 22.9 ms for ``(4, 8)`` (thread CPU time, one torch thread).
     """
 
-    def __init__(self, channels: tuple[int, ...] = (8, 16), features: int = 64):
+    def __init__(self, channels: tuple[int, ...] = (8, 16), features: int = 64, activation: str = "elu"):
         super().__init__()
+        act = ACTIVATIONS[activation]
         layers: list[nn.Module] = []
         for c_in, c_out in zip((2,) + tuple(channels[:-1]), channels):
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.ELU()]
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), act()]
         self.conv = nn.Sequential(*layers)
         with torch.no_grad():
             flat = self.conv(torch.zeros(1, 2, *MAP_SHAPE)).numel()
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, features), nn.ELU())
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, features), act())
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
         batch = maps.shape[:-3]
@@ -127,9 +140,9 @@ class LinearMapEncoder(nn.Module):
     (4, 8)-channel :class:`MapEncoder`'s 27 ms (thread CPU time, one torch thread).
     """
 
-    def __init__(self, features: int = 64):
+    def __init__(self, features: int = 64, activation: str = "elu"):
         super().__init__()
-        self.head = nn.Sequential(nn.Linear(2 * MAP_SHAPE[0] * MAP_SHAPE[1], features), nn.ELU())
+        self.head = nn.Sequential(nn.Linear(2 * MAP_SHAPE[0] * MAP_SHAPE[1], features), ACTIVATIONS[activation]())
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
         return self.head(maps.flatten(-3))
@@ -138,8 +151,8 @@ class LinearMapEncoder(nn.Module):
 def make_map_encoder(config: NetworkConfig, kind: str | None = None) -> nn.Module:
     """The map encoder ``kind`` names (default: ``config.map_encoder``)."""
     if (kind or config.map_encoder) == "linear":
-        return LinearMapEncoder(config.map_features)
-    return MapEncoder(config.map_channels, config.map_features)
+        return LinearMapEncoder(config.map_features, config.activation)
+    return MapEncoder(config.map_channels, config.map_features, config.activation)
 
 
 class _StridedConv(torch.autograd.Function):
@@ -227,10 +240,11 @@ class Actor(nn.Module):
         self.vector_dim = ob.VECTOR_DIM + (ob.FOOTHOLD_DIM if config.foothold_inputs else 0)
         self.in_keys = actor_in_keys(config)
         self.normalizer = EmpiricalNormalizer(self.vector_dim)
-        self.estimator = mlp((ob.PROPRIO_ENV_DIM,) + tuple(config.estimator_hidden), 3)
+        self.estimator = mlp((ob.PROPRIO_ENV_DIM,) + tuple(config.estimator_hidden), 3,
+                             activation=config.activation)
         self.encoder = make_map_encoder(config)
         self.mlp = mlp((self.vector_dim + config.map_features,) + tuple(config.actor_hidden), num_actions,
-                       last_gain=0.01)
+                       last_gain=0.01, activation=config.activation)
 
     def estimate_velocity(self, proprio: torch.Tensor) -> torch.Tensor:
         """v̂ ``[N, 3]`` (m/s, body frame) from proprioception without v̂ ``[N, 54]``."""
@@ -285,7 +299,7 @@ class Critic(nn.Module):
         self.detach_features = config.critic_map_features == "actor"
         if self.own_encoder:
             self.encoder = make_map_encoder(config, config.critic_map_encoder)
-        self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1)
+        self.mlp = mlp((size + config.map_features,) + tuple(config.critic_hidden), 1, activation=config.activation)
 
     def vector(self, command, behaviour, proprio, critic_state) -> torch.Tensor:
         return torch.cat([command, behaviour, proprio, critic_state], -1)
