@@ -3,6 +3,8 @@ pass gives the same action and v̂ gradient as the two passes it replaced."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from torch.nn import functional as F
@@ -115,8 +117,7 @@ def test_the_activation_option_reaches_every_hidden_layer(name, module, encoder)
         outputs = 2 if net is actor else 1
         assert kinds.count(module) == linear_or_conv - outputs
     # the same parameters as the default config's networks: a checkpoint loads into either
-    default = Actor(NetworkConfig(actor_hidden=(8, 8), critic_hidden=(8,), estimator_hidden=(8,), map_channels=(2, 2),
-                                  map_features=4, map_encoder=encoder))
+    default = Actor(dataclasses.replace(cfg, activation="elu"))
     assert actor.state_dict().keys() == default.state_dict().keys()
     actor.load_state_dict(default.state_dict())
     # the encoder computed by hand with the loaded weights and the activation's function
