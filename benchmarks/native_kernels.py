@@ -3,13 +3,15 @@
     python benchmarks/native_kernels.py                              # the cpu preset's stage-1 task env, N = 256
     python benchmarks/native_kernels.py --set task.map_source=sensor  # maps with class labels
     python benchmarks/native_kernels.py --training 12                 # two trainers, iterations alternating
+    python benchmarks/native_kernels.py --envs 1 4 16                 # also the search on the first n envs
 
 One step of the task env is captured after 10 warm-up steps of an open-loop trot: the arguments
 of its ``sample_map_layers`` and ``search_footholds`` calls. Each is then run with the kernels off
 (PyTorch) and on (numba), the results compared bit for bit (the script stops if they differ), and
 timed: thread CPU ms per call, median of interleaved calls, and the ratio native ÷ PyTorch. The
 planner's culled collision test, the part of its search that the kernel replaces, is also timed
-alone.
+alone. ``--envs n …`` also times the search on the captured step's first ``n`` envs, the sizes the
+planner searches in a partial reset (a few envs at a time), where a call's fixed costs weigh most.
 
 ``--training K`` then builds two trainers of the preset's stage 1 from the same seed and runs
 their iterations alternately, one with the kernels on and one with them off (each with its own
@@ -62,9 +64,11 @@ def main():
     p.add_argument("--reps", type=int, default=30, help="interleaved calls per timing (median)")
     p.add_argument("--training", type=int, default=0, metavar="K",
                    help="also K alternating iterations of two trainers, kernels on and off")
+    p.add_argument("--envs", type=int, nargs="+", default=[], metavar="N",
+                   help="also the search on the captured step's first N envs")
     a = p.parse_args()
-    if a.reps < 1 or a.training < 0:
-        p.error("--reps must be >= 1 and --training >= 0")
+    if a.reps < 1 or a.training < 0 or any(n < 1 for n in a.envs):
+        p.error("--reps and every --envs must be >= 1 and --training >= 0")
     if not native.available():
         raise SystemExit("numba is not installed: pip install -c constraints.txt -e '.[native]'")
     torch.set_num_threads(1)
@@ -86,13 +90,14 @@ def main():
     if search is None:
         print("the planner did not search this step: no planner rows")
     else:
-        compare_planner(search, a.reps)
+        compare_planner(search, a.reps, a.envs)
     if a.training:
         compare_training(a)
 
 
-def compare_planner(search, reps: int) -> None:
-    """The planner's rows: the whole search, then its culled collision test alone."""
+def compare_planner(search, reps: int, subsets: list[int]) -> None:
+    """The planner's rows: the whole search, then its culled collision test alone, then the search
+    on the first ``n`` envs for each ``n`` in ``subsets``."""
     args, kwargs = search
     culled = {**kwargs, "method": "culled"}
     compare("search_footholds (culled)", lambda: search_footholds(*args, **culled), reps)
@@ -110,7 +115,13 @@ def compare_planner(search, reps: int) -> None:
                                 "native": lambda: native.culled_collisions(*flat)}, reps)
     print(f"{'  of which the culled collision test':<44} {ms['torch']:>8.2f} {ms['native']:>8.2f} "
           f"{ms['native'] / ms['torch']:>7.2f}   ({int(mask.sum()):,} colliding candidates, the same masks)")
-
+    n_envs = args[0].shape[0]
+    for n in subsets:
+        def first(x, n=min(n, n_envs)):
+            return x[:n].contiguous() if torch.is_tensor(x) and x.dim() > 0 and x.shape[0] == n_envs else x
+        part_args, part_kwargs = [first(x) for x in args], {k: first(v) for k, v in culled.items()}
+        compare(f"search_footholds on the first {min(n, n_envs)} env(s)",
+                lambda a=part_args, k=part_kwargs: search_footholds(*a, **k), reps)
 
 
 # Metrics that are clocks or loads, not training numbers: they differ between the two trainers.
