@@ -62,7 +62,8 @@ class NetworkConfig:
     """Every hidden layer's activation: ``"elu"`` (the paper's), ``"relu"`` or ``"silu"``. On a
     CPU ReLU makes the actor's and critic's forward + backward 8 % cheaper for the cpu networks
     (``benchmarks/activation_cost.py``), but with it stage 1 of the cpu preset walked on none of
-    three seeds within 0.6 M env steps, against 0.30–0.41 M with the ELU (README, learning-speed table)."""
+    three seeds within 0.6 M env steps (SiLU: on one), against 0.30–0.41 M with the ELU on all
+    three (README, learning-speed table)."""
 
     def __post_init__(self):
         for name in ("actor_hidden", "critic_hidden", "estimator_hidden", "map_channels"):
