@@ -4,42 +4,29 @@
     python benchmarks/activation_cost.py --networks paper
 
 The ELU and its gradient are about 15 % of the update's CPU time (``update_ops.py``), and oneDNN
-could fuse ReLU, SiLU or GELU into a convolution but not the ELU (in inference only: PyTorch 2.13's
-``mkldnn._convolution_pointwise`` has no backward). This times one forward + backward of the
-actor (estimator, map CNN, MLP; the loss's pass) and of the critic on a minibatch of random inputs,
-with every ``nn.ELU`` of a copy of the same networks replaced, thread CPU ms on one torch thread,
-median of ``--reps`` calls interleaved round by round. A price, not a result: another activation
-changes what the networks learn, which this does not measure.
+could fuse ReLU, SiLU or GELU into a convolution but not the ELU (for inference only: PyTorch
+2.13's ``mkldnn._convolution_pointwise`` has no autograd formula). This times one forward +
+backward of the actor (estimator, map CNN, MLP; the loss's pass) and of the critic on a minibatch
+of random inputs for each activation :class:`~semloco.rl.networks.NetworkConfig` offers
+(``networks.activation``), thread CPU ms on one torch thread, median of ``--reps`` calls
+interleaved round by round. A price only: what an activation does to learning is
+``learning_speed.py --set networks.activation=…``'s to measure.
 """
 
 from __future__ import annotations
 
-import copy
+from dataclasses import replace
 
 import torch
-from torch import nn
 
 from _common import interleaved_thread_ms, load_average, machine, network_minibatch_arguments
 from semloco.geometry import MAP_SHAPE
 from semloco.rl import observation as ob
-from semloco.rl.networks import Actor, Critic
-
-ACTIVATIONS = {"ELU (kept)": nn.ELU, "ReLU": nn.ReLU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU}
-
-
-def with_activation(module: nn.Module, activation: type[nn.Module]) -> nn.Module:
-    """A copy of ``module`` with every ``nn.ELU`` replaced by ``activation()``."""
-    module = copy.deepcopy(module)
-    for parent in module.modules():
-        for name, child in parent.named_children():
-            if isinstance(child, nn.ELU):
-                setattr(parent, name, activation())
-    return module
+from semloco.rl.networks import ACTIVATIONS, Actor, Critic
 
 
 def main():
     a, config = network_minibatch_arguments(__doc__)
-    actor, critic = Actor(config), Critic(config)
     n = a.batch
     command, behaviour = torch.randn(n, 3), torch.randn(n, 13)
     proprio, critic_state = torch.randn(n, ob.PROPRIO_ENV_DIM), torch.randn(n, ob.CRITIC_STATE_DIM)
@@ -59,9 +46,10 @@ def main():
         return call
 
     rows = {}
-    for name, activation in ACTIVATIONS.items():
-        rows[("actor", name)] = actor_pass(with_activation(actor, activation))
-        rows[("critic", name)] = critic_pass(with_activation(critic, activation))
+    for name in ACTIVATIONS:
+        networks = replace(config, activation=name)
+        rows[("actor", name)] = actor_pass(Actor(networks))
+        rows[("critic", name)] = critic_pass(Critic(networks))
     for call in rows.values():
         call()
     ms = interleaved_thread_ms(rows, a.reps)
@@ -70,8 +58,9 @@ def main():
     print(f"{'activation':<12} {'actor':>8} {'':>6} {'critic':>8} {'':>6}")
     for name in ACTIVATIONS:
         actor_ms, critic_ms = ms[("actor", name)], ms[("critic", name)]
-        print(f"{name:<12} {actor_ms:>8.2f} {actor_ms / ms[('actor', 'ELU (kept)')]:>6.2f} "
-              f"{critic_ms:>8.2f} {critic_ms / ms[('critic', 'ELU (kept)')]:>6.2f}")
+        label = name + (" (kept)" if name == "elu" else "")
+        print(f"{label:<12} {actor_ms:>8.2f} {actor_ms / ms[('actor', 'elu')]:>6.2f} "
+              f"{critic_ms:>8.2f} {critic_ms / ms[('critic', 'elu')]:>6.2f}")
 
 
 if __name__ == "__main__":
