@@ -513,7 +513,7 @@ def main():
     print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
           f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
-          f"torch thread(s), critic beside actor: {trainer._actor_loss is not None}; load average {load_average()}")
+          f"torch thread(s), critic beside actor: {trainer._critic_beside}; load average {load_average()}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     r_bound = batch / (median(work) / cores)
     print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "

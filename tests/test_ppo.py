@@ -169,16 +169,16 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_ma
         trainer.close()
 
 
-@pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
-def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
-    """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
-    gradients, a non-functional loss) moves the parameters as the plain implementation does:
-    ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam."""
+def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=None):
+    """One ``_update`` of a tiny trainer and the plain implementation it replaced, on the same batch:
+    ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam.
+    ``critic_rows``: the reference's value loss reads only a minibatch's first ``critic_rows`` rows.
+    Returns both parameter lists, both learning rates and the trainer's metrics."""
     import copy
 
     from torchrl.objectives import ClipPPOLoss
 
-    trainer, cfg = _tiny_trainer(critic_maps)
+    trainer, cfg = _tiny_trainer(critic_maps, extra)
     ppo = cfg.ppo
     try:
         data = next(trainer._iterator).copy()
@@ -189,6 +189,7 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         policy, value, actor = copy.deepcopy((trainer.policy, trainer.value, trainer.actor_net))
         generator = torch.Generator().manual_seed(0)
         generator.set_state(trainer.generator.get_state())
+        metrics = trainer._update(flat.clone())
     finally:
         trainer.close()
     params = _unique(list(policy.parameters()) + list(value.parameters()))
@@ -204,9 +205,11 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
         for k in range(ppo.minibatches):
             batch = flat[perm[k * mb:(k + 1) * mb]]
             out = loss(batch)
+            value_loss = out["loss_critic"] if critic_rows is None else \
+                loss.loss_critic(batch[:critic_rows])[0].mean()
             v_hat = actor.estimate_velocity(batch[ob.OBS_PROPRIO])
             est = (v_hat - batch[ob.LIN_VEL_TARGET]).square().sum(-1).mean()
-            total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + ppo.estimator_coeff * est
+            total = out["loss_objective"] + value_loss + out["loss_entropy"] + ppo.estimator_coeff * est
             kl = float(out["kl_approx"])
             opt.zero_grad()
             total.backward()
@@ -216,12 +219,68 @@ def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
                 min(ppo.lr_bounds[1], lr * 1.5) if kl < 0.5 * ppo.desired_kl else lr
             for g in opt.param_groups:
                 g["lr"] = lr
-    metrics = trainer._update(flat)
-    assert trainer.learning_rate == pytest.approx(lr)
-    for a, b in zip(trainer._params, params):
+    return trainer._params, params, trainer.learning_rate, lr, metrics
+
+
+@pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
+def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
+    """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
+    gradients, a non-functional loss) moves the parameters as the plain implementation does."""
+    ours, plain, lr, plain_lr, metrics = _plain_update((), critic_maps)
+    assert lr == pytest.approx(plain_lr)
+    for a, b in zip(ours, plain):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
     for key in ("approx_kl", "clip_fraction", "explained_variance", "estimator_mse", "grad_norm", "entropy"):
         assert math.isfinite(metrics[key]), key
+
+
+@pytest.mark.parametrize("beside", [True, False])
+def test_a_critic_fraction_trains_the_value_on_the_first_rows_of_each_minibatch(beside, one_torch_thread):
+    """``ppo.critic_fraction=0.4``: the value loss of each 16-row minibatch reads its first
+    round(0.4 × 16) = 6 rows, the policy loss all 16, in the critic's thread or in the actor's."""
+    extra = ("ppo.critic_fraction=0.4", f"ppo.critic_beside_actor={beside}")
+    ours, plain, lr, plain_lr, _ = _plain_update(extra, critic_rows=6)
+    assert lr == pytest.approx(plain_lr)
+    for a, b in zip(ours, plain):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
+    # the same reference with the whole minibatch in the value loss moves the critic elsewhere
+    _, whole, _, _, _ = _plain_update(extra)
+    assert not all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(ours, whole))
+
+
+def test_a_critic_fraction_puts_the_critics_rows_and_only_those_through_its_network(one_torch_thread):
+    """The critic's network sees 6 rows per minibatch step (16 × 0.4), the first of each minibatch."""
+    trainer, _ = _tiny_trainer("own", ("ppo.critic_fraction=0.4",))
+    try:
+        flat = _update_batch(trainer).select(*trainer._loss_keys, strict=False)
+        generator = torch.Generator()
+        generator.set_state(trainer.generator.get_state())
+        seen = []
+        hook = trainer.critic_net.register_forward_hook(lambda m, args, out: seen.append(args[3].clone()))
+        trainer._update(flat)
+        hook.remove()
+        ppo, size = trainer.ppo, flat.shape[0]
+        mb = size // ppo.minibatches
+        expected = []
+        for _ in range(ppo.epochs):
+            perm = torch.randperm(size, generator=generator)
+            expected += [flat[ob.CRITIC_STATE][perm[k * mb:k * mb + 6]] for k in range(ppo.minibatches)]
+        assert mb == 16 and len(seen) == len(expected)
+        for a, b in zip(seen, expected):
+            assert torch.equal(a, b)
+    finally:
+        trainer.close()
+
+
+@pytest.mark.parametrize("fraction", [0.0, -0.5, 1.5, float("nan")])
+def test_a_critic_fraction_outside_zero_to_one_is_refused(fraction):
+    with pytest.raises(ValueError, match="critic_fraction"):
+        PPOConfig(critic_fraction=fraction)
+
+
+def test_a_critic_fraction_needs_a_critic_with_its_own_encoder():
+    with pytest.raises(ValueError, match="critic_fraction.*own map encoder"):
+        _tiny_trainer("actor", ("ppo.critic_fraction=0.5",))
 
 
 @pytest.fixture

@@ -76,6 +76,11 @@ class PPOConfig:
     pass in a second thread beside the actor's; the gradients are the same to the bit. Only for a
     critic with its own map encoder (``networks.critic_map_features="own"``) and synchronous
     collection: during a synchronous update the sim's core idles."""
+    critic_fraction: float = 1.0
+    """Share of each minibatch that the value loss reads: its first ``round(fraction × size)`` rows,
+    a random subset (minibatches are drawn from a fresh permutation each epoch). The policy loss
+    reads the whole minibatch. Below 1 the critic's forward and backward passes shrink by that
+    share (in its own thread with ``critic_beside_actor``)."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -87,6 +92,8 @@ class PPOConfig:
             raise ValueError(f"max_importance_weight must be >= 1, got {self.max_importance_weight}")
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError("gamma must lie in (0, 1] and lmbda in [0, 1]")
+        if not 0 < self.critic_fraction <= 1:
+            raise ValueError(f"critic_fraction must lie in (0, 1], got {self.critic_fraction}")
 
 
 class Advantage:
@@ -304,8 +311,13 @@ class PPOTrainer:
         # asynchronous collection keeps the other core busy during the update (there the thread made
         # it 1.17 s against 0.91 s, benchmarks/train_throughput.py --collectors 1); and two teams of
         # several intra-op threads would share the cores.
-        if (ppo.critic_beside_actor and self.critic_net.own_encoder and self.device.type == "cpu"
-                and not async_collection and torch.get_num_threads() == 1):
+        two_threads = bool(self.critic_net.own_encoder and self.device.type == "cpu" and not async_collection
+                           and torch.get_num_threads() == 1)
+        self._critic_beside = two_threads and ppo.critic_beside_actor
+        if ppo.critic_fraction < 1 and not self.critic_net.own_encoder:
+            raise ValueError(f"critic_fraction={ppo.critic_fraction} < 1 needs a critic with its own map encoder "
+                             f"(networks.critic_map_features='own'): on the actor's features it reads the actor's pass")
+        if self._critic_beside or ppo.critic_fraction < 1:
             self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
@@ -447,6 +459,7 @@ class PPOTrainer:
         watch = watch or Stopwatch()
         size = flat.shape[0]
         mb = size // ppo.minibatches
+        critic_rows = max(1, round(ppo.critic_fraction * mb))
         # Only what the loss reads: the "next" half would be copied with every shuffle.
         flat = flat.select(*self._loss_keys, strict=False)
         extra = {}
@@ -463,17 +476,25 @@ class PPOTrainer:
                     batch = flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
                 if self._actor_loss is not None:
                     self.optimizer.zero_grad(set_to_none=True)
-                    critic = self._critic_pool().submit(self._critic_step, batch.clone(False))
+                    # a shallow copy (or the first rows, a view): the critic writes state_value into it
+                    critic_batch = batch.clone(False) if critic_rows == mb else batch[:critic_rows]
+                    critic = self._critic_pool().submit(self._critic_step, critic_batch) if self._critic_beside \
+                        else None
                     try:
                         with watch("loss"):  # the actor's part; the critic's runs beside it
                             losses = self._actor_loss(batch)
                             total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
                         with watch("backward"):
                             total.backward()
-                        with watch("critic_wait"):  # the critic's thread, when it finishes after the actor's
-                            loss_critic = critic.result()
+                        if critic is None:
+                            with watch("critic"):
+                                loss_critic = self._critic_step(critic_batch)
+                        else:
+                            with watch("critic_wait"):  # the critic's thread, when it finishes after the actor's
+                                loss_critic = critic.result()
                     except BaseException as error:
-                        critic_error = critic.exception()  # wait first: no gradient may land after the raise
+                        # wait first: no gradient may land after the raise
+                        critic_error = critic.exception() if critic is not None else None
                         if critic_error is not None and critic_error is not error:
                             error.add_note(f"the critic's thread raised too: {critic_error!r}")
                         raise
@@ -508,7 +529,7 @@ class PPOTrainer:
 
     def _advantage(self, data: TensorDictBase) -> TensorDictBase:
         """GAE of a collected batch (the critic's pass split over two threads with ``critic_beside_actor``)."""
-        if self._actor_loss is None:
+        if not self._critic_beside:
             return self.gae(data)
         return self.gae(data, self._critic_pool())
 
