@@ -456,6 +456,8 @@ def main():
           f"K = {task.env.num_obstacles}, networks {cfg.networks.actor_hidden} "
           f"{cfg.networks.map_channels if cfg.networks.map_encoder == 'cnn' else 'linear map encoder'}, "
           f"load average {load_average()}")
+    if a.overrides:
+        print("overrides: " + " ".join(a.overrides))
 
     bare = Go2Env(task.env)
     td = bare.reset()
