@@ -173,7 +173,8 @@ def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=
     """One ``_update`` of a tiny trainer and the plain implementation it replaced, on the same batch:
     ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam.
     ``critic_rows``: the reference's value loss reads only a minibatch's first ``critic_rows`` rows.
-    Returns both parameter lists, both learning rates and the trainer's metrics."""
+    Returns both parameter lists, both learning rates, the trainer's metrics and whether its critic
+    had a thread of its own."""
     import copy
 
     from torchrl.objectives import ClipPPOLoss
@@ -190,6 +191,7 @@ def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=
         generator = torch.Generator().manual_seed(0)
         generator.set_state(trainer.generator.get_state())
         metrics = trainer._update(flat.clone())
+        beside = trainer._critic_beside
     finally:
         trainer.close()
     params = _unique(list(policy.parameters()) + list(value.parameters()))
@@ -219,14 +221,14 @@ def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=
                 min(ppo.lr_bounds[1], lr * 1.5) if kl < 0.5 * ppo.desired_kl else lr
             for g in opt.param_groups:
                 g["lr"] = lr
-    return trainer._params, params, trainer.learning_rate, lr, metrics
+    return trainer._params, params, trainer.learning_rate, lr, metrics, beside
 
 
 @pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
 def test_update_equals_the_plain_ppo_step_it_replaced(critic_maps):
     """One ``_update`` (one estimator pass, index_select minibatches, fused Adam, sub-pixel conv
     gradients, a non-functional loss) moves the parameters as the plain implementation does."""
-    ours, plain, lr, plain_lr, metrics = _plain_update((), critic_maps)
+    ours, plain, lr, plain_lr, metrics, _ = _plain_update((), critic_maps)
     assert lr == pytest.approx(plain_lr)
     for a, b in zip(ours, plain):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
@@ -239,12 +241,13 @@ def test_a_critic_fraction_trains_the_value_on_the_first_rows_of_each_minibatch(
     """``ppo.critic_fraction=0.4``: the value loss of each 16-row minibatch reads its first
     round(0.4 × 16) = 6 rows, the policy loss all 16, in the critic's thread or in the actor's."""
     extra = ("ppo.critic_fraction=0.4", f"ppo.critic_beside_actor={beside}")
-    ours, plain, lr, plain_lr, _ = _plain_update(extra, critic_rows=6)
+    ours, plain, lr, plain_lr, _, in_own_thread = _plain_update(extra, critic_rows=6)
+    assert in_own_thread is beside
     assert lr == pytest.approx(plain_lr)
     for a, b in zip(ours, plain):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
     # the same reference with the whole minibatch in the value loss moves the critic elsewhere
-    _, whole, _, _, _ = _plain_update(extra)
+    _, whole, *_ = _plain_update(extra)
     assert not all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(ours, whole))
 
 
@@ -278,9 +281,10 @@ def test_a_critic_fraction_outside_zero_to_one_is_refused(fraction):
         PPOConfig(critic_fraction=fraction)
 
 
-def test_a_critic_fraction_needs_a_critic_with_its_own_encoder():
+@pytest.mark.parametrize("critic_maps", ["actor", "shared"])
+def test_a_critic_fraction_needs_a_critic_with_its_own_encoder(critic_maps):
     with pytest.raises(ValueError, match="critic_fraction.*own map encoder"):
-        _tiny_trainer("actor", ("ppo.critic_fraction=0.5",))
+        _tiny_trainer(critic_maps, ("ppo.critic_fraction=0.5",))
 
 
 @pytest.fixture

@@ -77,8 +77,9 @@ class PPOConfig:
     critic with its own map encoder (``networks.critic_map_features="own"``) and synchronous
     collection: during a synchronous update the sim's core idles."""
     critic_fraction: float = 1.0
-    """Share of each minibatch that the value loss reads: its first ``round(fraction × size)`` rows,
-    a random subset (minibatches are drawn from a fresh permutation each epoch). The policy loss
+    """Share of each minibatch that the value loss reads: its first ``round(fraction × size)`` rows
+    (Python's ``round``, halves to even; at least one), a random subset (minibatches are drawn from
+    a fresh permutation each epoch). The policy loss
     reads the whole minibatch. Below 1 the critic's forward and backward passes shrink by that
     share (in its own thread with ``critic_beside_actor``)."""
 
@@ -316,7 +317,8 @@ class PPOTrainer:
         self._critic_beside = two_threads and ppo.critic_beside_actor
         if ppo.critic_fraction < 1 and not self.critic_net.own_encoder:
             raise ValueError(f"critic_fraction={ppo.critic_fraction} < 1 needs a critic with its own map encoder "
-                             f"(networks.critic_map_features='own'): on the actor's features it reads the actor's pass")
+                             f"(networks.critic_map_features='own'): a critic on the actor's map features reads "
+                             f"them from the actor's pass over every row, so fewer rows would save nothing")
         if self._critic_beside or ppo.critic_fraction < 1:
             self._actor_loss = self._make_loss(critic=False)
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
