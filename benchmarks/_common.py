@@ -186,3 +186,13 @@ def network_minibatch_arguments(doc: str):
     torch.set_num_threads(1)
     torch.manual_seed(0)
     return a, (preset("cpu").networks if a.networks == "preset" else NetworkConfig())
+
+
+def random_network_inputs(n: int) -> tuple[torch.Tensor, ...]:
+    """Random inputs of ``n`` rows for the actor and the critic: ``(command, behaviour, proprio,
+    critic_state, maps)`` in their shapes (values do not change the networks' cost)."""
+    from semloco.geometry import MAP_SHAPE
+    from semloco.rl import observation as ob
+
+    return (torch.randn(n, 3), torch.randn(n, 13), torch.randn(n, ob.PROPRIO_ENV_DIM),
+            torch.randn(n, ob.CRITIC_STATE_DIM), torch.randn(n, 2, *MAP_SHAPE))

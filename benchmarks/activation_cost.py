@@ -17,20 +17,15 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import torch
-
-from _common import interleaved_thread_ms, load_average, machine, network_minibatch_arguments
-from semloco.geometry import MAP_SHAPE
-from semloco.rl import observation as ob
+from _common import (interleaved_thread_ms, load_average, machine, network_minibatch_arguments,
+                     random_network_inputs)
 from semloco.rl.networks import ACTIVATIONS, Actor, Critic
 
 
 def main():
     a, config = network_minibatch_arguments(__doc__)
     n = a.batch
-    command, behaviour = torch.randn(n, 3), torch.randn(n, 13)
-    proprio, critic_state = torch.randn(n, ob.PROPRIO_ENV_DIM), torch.randn(n, ob.CRITIC_STATE_DIM)
-    maps = torch.randn(n, 2, *MAP_SHAPE)
+    command, behaviour, proprio, critic_state, maps = random_network_inputs(n)
 
     def actor_pass(net):
         def call():

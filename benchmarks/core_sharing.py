@@ -29,9 +29,7 @@ import time
 
 import torch
 
-from _common import load_average, machine, network_minibatch_arguments
-from semloco.geometry import MAP_SHAPE
-from semloco.rl import observation as ob
+from _common import load_average, machine, network_minibatch_arguments, random_network_inputs
 from semloco.rl.networks import Actor
 
 WARMUP = 3
@@ -41,7 +39,8 @@ WINDOW_S = 1.5
 def actor_pass(networks, n: int):
     """A fresh actor and a function running its forward + backward on ``n`` random rows."""
     net = Actor(networks)
-    args = (torch.randn(n, 3), torch.randn(n, 13), torch.randn(n, ob.PROPRIO_ENV_DIM), torch.randn(n, 2, *MAP_SHAPE))
+    command, behaviour, proprio, _, maps = random_network_inputs(n)
+    args = (command, behaviour, proprio, maps)
 
     def call():
         net.zero_grad(set_to_none=True)
