@@ -198,7 +198,7 @@ def _loss_batch(trainer: PPOTrainer):
 
 def lag_free_update(task, cfg, batches: int) -> None:
     trainer = PPOTrainer(task, cfg.ppo, cfg.networks)
-    if trainer._actor_loss is None:
+    if not trainer._critic_beside:
         raise SystemExit("probe 4 needs the critic beside the actor (a critic with its own map encoder, 1 thread)")
     for _ in range(2):
         trainer.iteration()

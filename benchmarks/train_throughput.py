@@ -137,6 +137,7 @@ class LegacyTrainer(PPOTrainer):
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=self.value, average_gae=False)
         self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
         self._actor_loss, self._critic_thread = None, None  # the update in one thread
+        self._critic_beside = False
         self.optimizer = torch.optim.Adam(self._params, lr=ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
         self.frames_per_batch = self.num_envs * ppo.steps_per_env

@@ -79,9 +79,11 @@ class PPOConfig:
     critic_fraction: float = 1.0
     """Share of each minibatch that the value loss reads: its first ``round(fraction × size)`` rows
     (Python's ``round``, halves to even; at least one), a random subset (minibatches are drawn from
-    a fresh permutation each epoch). The policy loss
-    reads the whole minibatch. Below 1 the critic's forward and backward passes shrink by that
-    share (in its own thread with ``critic_beside_actor``)."""
+    a fresh permutation each epoch). The policy loss reads the whole minibatch. Below 1 the
+    critic's forward and backward passes shrink by that share (in its own thread with
+    ``critic_beside_actor``). At 0.5 the cpu preset's update took a third less CPU time but about
+    as long (the actor's thread bounds it), and stage 1 walked about 0.2 M env steps later
+    (docs/throughput.md, "Thirteenth pass")."""
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
