@@ -14,7 +14,10 @@ Prints, measured in this run on the same machine:
 * training: collect + PPO update (epochs × minibatches) of each batch, and its seconds by layer as
   timed inside the training iterations (base env, transforms, policy, collector, update);
 
-and the ratios of each to the bare env, so the cost of every layer shows. Last, the *work bound*:
+and the ratios of each to the bare env, so the cost of every layer shows. The bare env is also
+timed in a block of ``--steps`` steps after every training iteration, so that each iteration has its
+own ratio against the bare env just before and after it (the *interleaved* line: less moved by the
+VM's drift within a run than the ratio of the medians to the before and after timings). Last, the *work bound*:
 the process CPU seconds of a training iteration (all its threads, MuJoCo's included) spread over
 the machine's cores without a gap: an estimate of the training rate that no schedule of this work
 (threads, processes, asynchronous collection) could beat on this machine. Another schedule does a
@@ -442,6 +445,8 @@ def main():
                    help="also draw where one training iteration's seconds go, against the bar's budget (0.40 × "
                         "the bare env's steps/s; 0.25 × with --networks paper)")
     a = p.parse_args()
+    if a.iterations < 1 or a.steps < 1:
+        p.error("--iterations and --steps must be >= 1 (the first iteration only warms up)")
     if a.plot and not a.plot.endswith(".png"):
         raise SystemExit(f"--plot must name a .png file, got {a.plot!r}")
     cfg = apply_overrides(preset(a.preset), [f"num_envs={a.num_envs}"] + a.overrides)
@@ -489,7 +494,7 @@ def main():
         trainer.close()
         raise SystemExit("--plot needs the in-process collector (workers = 1)")
     timer = CollectTimer(trainer, time.perf_counter) if trainer.env is not None else None
-    collect, update, work, layers = [], [], [], []
+    collect, update, work, layers, iteration_rates, bare_blocks = [], [], [], [], [], []
     for i in range(a.iterations + 1):
         cpu = time.process_time()
         m = trainer.iteration()
@@ -497,10 +502,12 @@ def main():
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
             work.append(time.process_time() - cpu)
+            iteration_rates.append(m["steps_per_s"])
             if timer is not None:
                 layers.append(measured_parts(m["collect_s"], *timer.pop(), m["update_s"]))
         elif timer is not None:
             timer.pop()  # the first iteration warms up
+        bare_blocks.append(rate(bare_step, a.steps, n))  # brackets each iteration with the bare env
     update_cpu = update_cpu_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
@@ -514,6 +521,9 @@ def main():
     print(f"{'task env (all transforms)':<34} {r_task:>10.0f} {r_task / r_ref:>10.2f}")
     print(f"{'collector + policy network':<34} {r_collect:>10.0f} {r_collect / r_ref:>10.2f}")
     print(f"{'training (collect + update)':<34} {r_train:>10.0f} {r_train / r_ref:>10.2f}")
+    paired = interleaved_ratios(iteration_rates, bare_blocks)
+    print(f"interleaved: training ÷ bare env per iteration, against the bare env timed just before and after it: "
+          f"median {median(paired):.2f} (min {min(paired):.2f}, max {max(paired):.2f}, {len(paired)} iterations)")
     print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
           f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
           f"torch thread(s), critic beside actor: {trainer._critic_beside}; load average {load_average()}")
@@ -542,6 +552,19 @@ def main():
         run_profile(task, cfg, a)
     if a.collectors:
         run_collectors(task, cfg, a, r_ref)
+
+
+def interleaved_ratios(iteration_rates: list[float], bare_blocks: list[float]) -> list[float]:
+    """Each training iteration's steps/s over the geometric mean of the bare env's rate in the blocks
+    timed just before and just after it (``bare_blocks[i]`` follows iteration ``i``, the warm-up
+    first; ``iteration_rates[j]`` is iteration ``j + 1``). The VM's speed drifts by up to a third
+    within one run, so a ratio of rates measured seconds apart moves less than one of the whole run's
+    medians against two bare-env timings taken before and after it."""
+    if len(bare_blocks) != len(iteration_rates) + 1:
+        raise ValueError(f"{len(bare_blocks)} bare-env blocks for {len(iteration_rates)} iterations: "
+                         f"one before each iteration and one after the last are needed")
+    return [r / math.sqrt(before * after)
+            for r, before, after in zip(iteration_rates, bare_blocks[:-1], bare_blocks[1:])]
 
 
 def lag_free_seconds(batch: int, r_bare: float, policy_collector_s: float, t_update: float) -> float:
