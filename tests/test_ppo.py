@@ -169,10 +169,11 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_ma
         trainer.close()
 
 
-def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=None):
+def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=None, steps=None):
     """One ``_update`` of a tiny trainer and the plain implementation it replaced, on the same batch:
     ClipPPOLoss, a separate estimator pass for its loss, advanced-indexing minibatches, Adam.
-    ``critic_rows``: the reference's value loss reads only a minibatch's first ``critic_rows`` rows.
+    ``critic_rows``: the reference's value loss reads only a minibatch's first ``critic_rows`` rows;
+    ``steps``: the reference stops after that many minibatch steps.
     Returns both parameter lists, both learning rates, the trainer's metrics and whether its critic
     had a thread of its own."""
     import copy
@@ -202,9 +203,13 @@ def _plain_update(extra: tuple[str, ...], critic_maps: str = "own", critic_rows=
     size = flat.shape[0]
     mb = size // ppo.minibatches
     lr = ppo.learning_rate
+    taken = 0
     for _ in range(ppo.epochs):
         perm = torch.randperm(size, generator=generator)
         for k in range(ppo.minibatches):
+            if steps is not None and taken == steps:
+                break
+            taken += 1
             batch = flat[perm[k * mb:(k + 1) * mb]]
             out = loss(batch)
             value_loss = out["loss_critic"] if critic_rows is None else \
@@ -273,6 +278,25 @@ def test_a_critic_fraction_puts_the_critics_rows_and_only_those_through_its_netw
             assert torch.equal(a, b)
     finally:
         trainer.close()
+
+
+@pytest.mark.parametrize("steps", [1, 4])
+def test_minibatch_steps_end_the_last_epoch_early(steps, one_torch_thread):
+    """``ppo.minibatch_steps``: 2 epochs × 3 minibatches cut to 4 steps (1 1/3 passes) or 1 step
+    move the parameters as the plain loop stopped after as many steps, and not as the full 6."""
+    extra = (f"ppo.minibatch_steps={steps}",)
+    ours, plain, lr, plain_lr, *_ = _plain_update(extra, steps=steps)
+    assert lr == pytest.approx(plain_lr)
+    for a, b in zip(ours, plain):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), (a - b).abs().max()
+    _, full, *_ = _plain_update(extra)
+    assert not all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(ours, full))
+
+
+@pytest.mark.parametrize("steps", [0, -1, 7])
+def test_minibatch_steps_outside_one_to_the_full_schedule_are_refused(steps):
+    with pytest.raises(ValueError, match="minibatch_steps"):
+        PPOConfig(epochs=2, minibatches=3, minibatch_steps=steps)
 
 
 @pytest.mark.parametrize("fraction", [0.0, -0.5, 1.5, float("nan")])

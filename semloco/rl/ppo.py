@@ -43,6 +43,10 @@ class PPOConfig:
     """T: policy steps per env per iteration."""
     epochs: int = 5
     minibatches: int = 4
+    minibatch_steps: int | None = None
+    """Gradient steps per update; ``None``: ``epochs × minibatches``. Fewer end the last epoch early
+    (2 epochs × 4 minibatches with 6 steps: 1.5 passes over the batch); the minibatches drawn are
+    the first ones of the full schedule."""
     learning_rate: float = 1e-3
     desired_kl: float = 0.01
     """Target of the adaptive learning rate (÷1.5 above 2×, ×1.5 below ½×)."""
@@ -89,6 +93,9 @@ class PPOConfig:
         for name in ("steps_per_env", "epochs", "minibatches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.minibatch_steps is not None and not 1 <= self.minibatch_steps <= self.epochs * self.minibatches:
+            raise ValueError(f"minibatch_steps must lie in [1, epochs × minibatches = {self.epochs * self.minibatches}] "
+                             f"or be None, got {self.minibatch_steps}")
         if not self.critic_coeff > 0:  # the loss's critic term would vanish (TorchRL drops it at 0)
             raise ValueError(f"critic_coeff must be > 0 (the critic trains with the policy), got {self.critic_coeff}")
         if not self.max_importance_weight >= 1.0:
@@ -458,7 +465,7 @@ class PPOTrainer:
 
     def _update(self, flat: TensorDictBase, watch: Stopwatch | None = None) -> dict[str, float]:
         """``epochs`` passes of ``minibatches`` clipped-PPO steps over the flat batch, in a fresh
-        random order each epoch."""
+        random order each epoch (``minibatch_steps`` steps in all when set)."""
         ppo = self.ppo
         watch = watch or Stopwatch()
         size = flat.shape[0]
@@ -471,9 +478,10 @@ class PPOTrainer:
             with watch("proximal"):
                 extra = self._reweight_to_proximal(flat, mb)
         stats = []
-        for _ in range(ppo.epochs):
+        steps = ppo.epochs * ppo.minibatches if ppo.minibatch_steps is None else ppo.minibatch_steps
+        for epoch in range(ppo.epochs):
             perm = torch.randperm(size, generator=self.generator).to(self.device)
-            for k in range(ppo.minibatches):
+            for k in range(min(ppo.minibatches, steps - epoch * ppo.minibatches)):
                 with watch("minibatch"):
                     # index_select copies whole rows: 2× faster than advanced indexing on the maps
                     idx = perm[k * mb:(k + 1) * mb]
