@@ -46,7 +46,9 @@ class PPOConfig:
     minibatch_steps: int | None = None
     """Gradient steps per update; ``None``: ``epochs × minibatches``. Fewer end the last epoch early
     (2 epochs × 4 minibatches with 6 steps: 1.5 passes over the batch); the minibatches drawn are
-    the first ones of the full schedule."""
+    the first ones of the full schedule. With 6 the cpu preset's stage 1 walked within 0.6 M env
+    steps on five seeds of five, no later than with 8, and its update took about a quarter less
+    (docs/throughput.md, "Thirteenth pass")."""
     learning_rate: float = 1e-3
     desired_kl: float = 0.01
     """Target of the adaptive learning rate (÷1.5 above 2×, ×1.5 below ½×)."""
