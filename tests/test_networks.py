@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from semloco.geometry import MAP_SHAPE
 from semloco.rl.networks import Actor, MapEncoder, NetworkConfig, _StridedConv
 
 NET = NetworkConfig(actor_hidden=(16,), critic_hidden=(16,), estimator_hidden=(8,), map_channels=(3, 5), map_features=4)
@@ -122,7 +123,7 @@ def test_the_activation_option_reaches_every_hidden_layer(name, module, encoder)
     actor.load_state_dict(default.state_dict())
     # the encoder computed by hand with the loaded weights and the activation's function
     act = {"relu": F.relu, "silu": F.silu}[name]
-    maps = torch.randn(3, 2, 30, 24)
+    maps = torch.randn(3, 2, *MAP_SHAPE)
     x = maps
     if encoder == "cnn":
         for conv in (m for m in default.encoder.conv if isinstance(m, torch.nn.Conv2d)):

@@ -482,6 +482,7 @@ class PPOTrainer:
         stats = []
         steps = ppo.epochs * ppo.minibatches if ppo.minibatch_steps is None else ppo.minibatch_steps
         for epoch in range(ppo.epochs):
+            # drawn for every epoch, run or not: the generator moves as in the full schedule
             perm = torch.randperm(size, generator=self.generator).to(self.device)
             for k in range(min(ppo.minibatches, steps - epoch * ppo.minibatches)):
                 with watch("minibatch"):
