@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 import json
 import math
 import subprocess
@@ -295,4 +296,57 @@ def test_the_cpu_avoid_preset_is_the_cpu_preset_with_the_avoidance_signal():
     assert avoid.task.observation.footholds and avoid.networks.foothold_inputs
     assert avoid.stage_task(0).command.ranges == ((0.3, 0.5), (-0.1, 0.1), (-0.3, 0.3))
     assert avoid.stage_task(1).command == cpu.stage_task(1).command
-    assert avoid.ppo == cpu.ppo
+    # E8 trained before the cpu preset took 6 of its 8 minibatch steps
+    assert cpu.ppo.minibatch_steps == 6 and avoid.ppo == replace(cpu.ppo, minibatch_steps=8)
+
+
+def _fake_checkpoint(path, fmt, preset_name, overrides):
+    from semloco.rl.train import save_checkpoint
+
+    save_checkpoint(path, {"format": fmt, "preset": preset_name, "overrides": overrides, "ablation": None,
+                           "seed": 0, "stage": 0, "trainer": {}})
+    return path
+
+
+@pytest.mark.parametrize("preset_name", ["cpu", "cpu-long"])
+def test_a_format_1_checkpoint_of_a_cpu_preset_keeps_the_whole_schedule_it_trained(tmp_path, preset_name):
+    from semloco.rl.train import checkpoint_config, read_checkpoint
+
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, preset_name, ["stages.0.max_minutes=3"]))
+    cfg = checkpoint_config(ck)
+    assert ck["format"] == 2 and ck["overrides"] == ["ppo.minibatch_steps=None", "stages.0.max_minutes=3"]
+    assert cfg.ppo.minibatch_steps is None and (cfg.ppo.epochs, cfg.ppo.minibatches) == (2, 4)
+    assert cfg.stages[0].max_minutes == 3
+    # a schedule the run set itself comes after the upgrade's and wins
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "b.pt", 1, preset_name, ["ppo.minibatch_steps=5"]))
+    assert checkpoint_config(ck).ppo.minibatch_steps == 5
+    # a format-2 checkpoint is read as saved: the preset's 6 steps
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 2, preset_name, []))
+    assert ck["overrides"] == [] and checkpoint_config(ck).ppo.minibatch_steps == 6
+
+
+def test_a_format_1_checkpoint_of_a_preset_without_a_step_count_is_unchanged(tmp_path):
+    from semloco.rl.train import checkpoint_config, read_checkpoint
+
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu-avoid", []))  # sets 8 itself
+    assert ck["overrides"] == ["ppo.minibatch_steps=None"] and checkpoint_config(ck).ppo.minibatch_steps is None
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "b.pt", 1, "smoke", ["seed=1"]))
+    assert ck["format"] == 2 and ck["overrides"] == ["seed=1"]
+
+
+def test_a_checkpoint_of_an_unknown_format_is_refused_by_name(tmp_path):
+    from semloco.rl.train import CheckpointError, read_checkpoint
+
+    with pytest.raises(CheckpointError, match=r"--resume: .*c\.pt' has checkpoint format 3; this semloco reads format 2"):
+        read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 3, "cpu", []), "--resume")
+
+
+def test_the_readmes_policies_read_with_the_schedule_they_trained():
+    from pathlib import Path
+
+    from semloco.rl.train import checkpoint_config, read_checkpoint
+
+    folder = Path(__file__).resolve().parents[1] / "docs" / "checkpoints"
+    for name in ("cpu_long_virtual.pt", "stage1_touchdown_footholds_cmd.pt"):  # run 3, E8
+        cfg = checkpoint_config(read_checkpoint(folder / name))
+        assert cfg.ppo.minibatch_steps is None and cfg.ppo.epochs * cfg.ppo.minibatches == 8

@@ -174,10 +174,13 @@ def preset(name: str) -> TrainConfig:
         # and a (8, 16) map encoder the PPO update of 6144 steps takes ~2.2× longer than with these
         # sizes, and the update, not the simulation, bounds the steps a 20-minute stage gets.
         # 2 epochs × 4 minibatches: half the update of 4 × 4, and stage 1 walked after fewer env
-        # steps (0.4 M against 0.5 M; 1 epoch: 0.6 M; benchmarks/learning_speed.py, README).
+        # steps (0.4 M against 0.5 M; 1 epoch: 0.6 M; benchmarks/learning_speed.py, README). Of
+        # those 8 minibatch steps 6 are taken (1.5 passes): the update takes about a quarter less,
+        # and on five seeds stage 1 walked no later than with 8 (docs/throughput.md, "Thirteenth
+        # pass"). The results trained before this schedule pin ppo.minibatch_steps=8.
         return TrainConfig(
             preset="cpu", num_envs=256, torch_threads=1,
-            ppo=PPOConfig(epochs=2),
+            ppo=PPOConfig(epochs=2, minibatch_steps=6),
             networks=NetworkConfig(actor_hidden=(256, 128, 64), critic_hidden=(256, 128, 64),
                                    map_channels=(4, 8), map_features=32),
             stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True),
@@ -210,6 +213,7 @@ CPU_AVOID_OVERRIDES = (
     "task.observation.footholds=true", "networks.foothold_inputs=true",
     "stages.0.command_initial=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
     "stages.0.command_ranges=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
+    "ppo.minibatch_steps=8",                     # E8 trained before the cpu preset took 6
 )
 """``cpu-avoid``: the overrides of the ``cpu`` preset that trained E8 (the README's commands)."""
 

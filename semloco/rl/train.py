@@ -51,7 +51,10 @@ from semloco.rl.loggers import CSV_FIRST, DEFAULT_LOGGERS, RunLog, parse_loggers
 from semloco.rl.ppo import PPOTrainer, velocity_probe
 from semloco.versions import package_versions
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
+"""2: the cpu presets take 6 minibatch steps per update; a format-1 checkpoint of a preset that now
+sets ``ppo.minibatch_steps`` trained every step of ``epochs × minibatches`` and is read with
+``ppo.minibatch_steps=None`` put before its own overrides (:func:`upgrade_checkpoint`)."""
 CHECKPOINT_KEYS = ("format", "preset", "overrides", "ablation", "seed", "stage", "trainer")
 """Keys every checkpoint holds (a slim copy too)."""
 RESUME_KEYS = ("stage_elapsed_s", "total_iterations", "steps_before_stage", "summary")
@@ -118,6 +121,8 @@ def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: boo
         raise CheckpointError(f"{flag}: {name!r} is not a semloco checkpoint ({kind})") from None
     if not isinstance(ck, dict) or "format" not in ck or "trainer" not in ck:
         raise CheckpointError(f"{flag}: {name!r} is a torch file but not a semloco training checkpoint")
+    if ck["format"] == 1:
+        ck = upgrade_checkpoint(ck)
     if ck["format"] != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{flag}: {name!r} has checkpoint format {ck['format']!r}; this semloco reads "
                               f"format {CHECKPOINT_FORMAT}")
@@ -132,6 +137,20 @@ def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: boo
         if missing:
             raise CheckpointError(f"{flag}: {name!r} cannot resume training (no {', '.join(missing)})")
     return ck
+
+
+def upgrade_checkpoint(ck: dict) -> dict:
+    """A format-1 checkpoint as format 2: before format 2 no preset set ``ppo.minibatch_steps``, so a
+    run of a preset that sets it now trained the whole schedule unless its overrides said otherwise
+    (they come after, and win). Other keys are unchanged; the file is not rewritten."""
+    if ck.get("format") != 1:
+        raise ValueError(f"upgrade_checkpoint: expected a format-1 checkpoint, got format {ck.get('format')!r}")
+    overrides = list(ck.get("overrides", []))
+    try:
+        sets_steps = preset(ck["preset"]).ppo.minibatch_steps is not None
+    except (KeyError, ValueError):  # no preset, or one that no longer exists: checkpoint_config says so
+        sets_steps = False
+    return {**ck, "format": 2, "overrides": (["ppo.minibatch_steps=None"] if sets_steps else []) + overrides}
 
 
 def checkpoint_config(ck: dict, flag: str = "--checkpoint") -> TrainConfig:
