@@ -207,10 +207,10 @@ def lag_free_update(task, cfg, batches: int) -> None:
     order = [torch.randperm(flat.shape[0], generator=torch.Generator().manual_seed(e)) for e in range(cfg.ppo.epochs)]
 
     def minibatches():  # as the trainer's update copies them: index_select of whole rows
-        for perm in order:
-            for k in range(cfg.ppo.minibatches):
-                idx = perm[k * mb:(k + 1) * mb]
-                yield flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
+        slots = [(perm, k) for perm in order for k in range(cfg.ppo.minibatches)][:cfg.ppo.update_steps]
+        for perm, k in slots:
+            idx = perm[k * mb:(k + 1) * mb]
+            yield flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
 
     second_loss = trainer._make_loss(critic=False)  # the actor's loss keeps v̂ between calls: one per thread
     actor_params = [p for p in trainer.policy.parameters() if p.requires_grad]
@@ -292,7 +292,7 @@ def lag_free_update(task, cfg, batches: int) -> None:
     med = {k: statistics.median(v) for k, v in wall.items()}
     steps = task.env.num_envs * cfg.ppo.steps_per_env
     print(f"\n4. the update rearranged without lag (s per batch of {steps} steps, wall clock, median of {batches}, "
-          f"alternating; {cfg.ppo.epochs} × {cfg.ppo.minibatches} minibatches)")
+          f"alternating; {cfg.ppo.schedule()})")
     for name, v in med.items():
         print(f"{name:<56} {v:>7.3f}")
     now = med["collection"] + med["update as the trainer runs it (critic beside actor)"]

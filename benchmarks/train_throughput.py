@@ -524,7 +524,7 @@ def main():
     paired = interleaved_ratios(iteration_rates, bare_blocks)
     print(f"interleaved: training ÷ bare env per iteration, against the bare env timed just before and after it: "
           f"median {median(paired):.2f} (min {min(paired):.2f}, max {max(paired):.2f}, {len(paired)} iterations)")
-    print(f"PPO update of {batch} steps ({cfg.ppo.epochs} epochs × {cfg.ppo.minibatches} minibatches): "
+    print(f"PPO update of {batch} steps ({cfg.ppo.schedule()}): "
           f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
           f"torch thread(s), critic beside actor: {trainer._critic_beside}; load average {load_average()}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

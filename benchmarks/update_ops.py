@@ -74,7 +74,7 @@ def main():
     total = sum(e.self_cpu_time_total for e in events)  # µs
     print(f"machine: {machine()}; load average {load_average()}")
     print(f"preset {cfg.preset}, stage {a.stage + 1}, networks {networks.actor_hidden} {networks.map_channels}, one update of "
-          f"{flat.shape[0]} steps ({ppo.epochs} epochs × {ppo.minibatches} minibatches), critic in the learner's thread")
+          f"{flat.shape[0]} steps ({ppo.schedule()}), critic in the learner's thread")
     print(f"update: {unprofiled:.3f} CPU s unprofiled, {total / 1e6:.3f} s of operations profiled")
     print(f"{'operation':<{WIDTH}} {'calls':>6} {'self ms':>9} {'share':>6}")
     for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:a.rows]:

@@ -299,6 +299,14 @@ def test_minibatch_steps_outside_one_to_the_full_schedule_are_refused(steps):
         PPOConfig(epochs=2, minibatches=3, minibatch_steps=steps)
 
 
+def test_the_update_steps_and_their_schedule_in_words():
+    assert PPOConfig(epochs=2, minibatches=3).update_steps == 6
+    assert PPOConfig(epochs=2, minibatches=3).schedule() == "2 epochs × 3 minibatches"
+    cut = PPOConfig(epochs=2, minibatches=3, minibatch_steps=4)
+    assert cut.update_steps == 4 and cut.schedule() == "4 steps of 2 epochs × 3 minibatches"
+    assert PPOConfig(epochs=2, minibatches=3, minibatch_steps=6).schedule() == "2 epochs × 3 minibatches"
+
+
 @pytest.mark.parametrize("fraction", [0.0, -0.5, 1.5, float("nan")])
 def test_a_critic_fraction_outside_zero_to_one_is_refused(fraction):
     with pytest.raises(ValueError, match="critic_fraction"):

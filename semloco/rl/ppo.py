@@ -46,8 +46,8 @@ class PPOConfig:
     minibatch_steps: int | None = None
     """Gradient steps per update; ``None``: ``epochs × minibatches``. Fewer end the last epoch early
     (2 epochs × 4 minibatches with 6 steps: 1.5 passes over the batch); the minibatches drawn are
-    the first ones of the full schedule. With 6 the cpu preset's stage 1 walked within 0.6 M env
-    steps on five seeds of five, no later than with 8, and its update took about a quarter less
+    the first ones of the full schedule. The cpu presets take 6: stage 1 walked within 0.6 M env
+    steps on five seeds of five, no later than with 8, and the update took about a quarter less
     (docs/throughput.md, "Thirteenth pass")."""
     learning_rate: float = 1e-3
     desired_kl: float = 0.01
@@ -90,6 +90,16 @@ class PPOConfig:
     ``critic_beside_actor``). At 0.5 the cpu preset's update took a third less CPU time but about
     as long (the actor's thread bounds it), and stage 1 walked about 0.2 M env steps later
     (docs/throughput.md, "Thirteenth pass")."""
+
+    @property
+    def update_steps(self) -> int:
+        """Minibatch (gradient) steps per update: ``minibatch_steps``, else ``epochs × minibatches``."""
+        return self.epochs * self.minibatches if self.minibatch_steps is None else self.minibatch_steps
+
+    def schedule(self) -> str:
+        """The update's schedule in words: ``"2 epochs × 4 minibatches"``, ``"6 steps of 2 epochs × 4 minibatches"``."""
+        full = f"{self.epochs} epochs × {self.minibatches} minibatches"
+        return full if self.update_steps == self.epochs * self.minibatches else f"{self.update_steps} steps of {full}"
 
     def __post_init__(self):
         for name in ("steps_per_env", "epochs", "minibatches"):
@@ -480,7 +490,7 @@ class PPOTrainer:
             with watch("proximal"):
                 extra = self._reweight_to_proximal(flat, mb)
         stats = []
-        steps = ppo.epochs * ppo.minibatches if ppo.minibatch_steps is None else ppo.minibatch_steps
+        steps = ppo.update_steps
         for epoch in range(ppo.epochs):
             # drawn for every epoch, run or not: the generator moves as in the full schedule
             perm = torch.randperm(size, generator=self.generator).to(self.device)
