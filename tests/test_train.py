@@ -325,11 +325,14 @@ def test_a_format_1_checkpoint_of_a_cpu_preset_keeps_the_whole_schedule_it_train
     assert ck["overrides"] == [] and checkpoint_config(ck).ppo.minibatch_steps == 6
 
 
-def test_a_format_1_checkpoint_of_a_preset_without_a_step_count_is_unchanged(tmp_path):
+def test_format_1_checkpoints_of_cpu_avoid_and_smoke_read_with_the_schedule_they_trained(tmp_path):
     from semloco.rl.train import checkpoint_config, read_checkpoint
 
-    ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu-avoid", []))  # sets 8 itself
-    assert ck["overrides"] == ["ppo.minibatch_steps=None"] and checkpoint_config(ck).ppo.minibatch_steps is None
+    # cpu-avoid pins 8 steps now; its format-1 runs took the whole 2 × 4, the same 8
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu-avoid", []))
+    cfg = checkpoint_config(ck)
+    assert ck["overrides"] == ["ppo.minibatch_steps=None"] and cfg.ppo.update_steps == 8
+    # smoke never set a step count: nothing is added
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "b.pt", 1, "smoke", ["seed=1"]))
     assert ck["format"] == 2 and ck["overrides"] == ["seed=1"]
 
