@@ -358,8 +358,8 @@ def run_profile(task, cfg, a) -> None:
     batch_n = cfg.num_envs * cfg.ppo.steps_per_env
     unit = "CPU seconds of the process (all its threads)" if a.clock == "cpu" else "wall-clock seconds"
     print(f"\nper iteration of {batch_n} steps, {unit}, median of {a.iterations}, the trainers alternating; "
-          f"before: {before_ppo.epochs} epochs × {before_ppo.minibatches} minibatches, after: {cfg.ppo.epochs} × "
-          f"{cfg.ppo.minibatches} in one thread, beside: after with the critic in a second thread:")
+          f"before: {before_ppo.epochs} epochs × {before_ppo.minibatches} minibatches (every step), after: "
+          f"{cfg.ppo.schedule()} in one thread, beside: after with the critic in a second thread:")
     print(f"{'part':<40} {'before s':>9} {'after s':>9} {'after/before':>12} {'beside s':>9}")
     for key, label in PARTS:
         b, f, c = parts["before"][key], parts["after"][key], parts["beside"][key]

@@ -300,11 +300,12 @@ def test_the_cpu_avoid_preset_is_the_cpu_preset_with_the_avoidance_signal():
     assert cpu.ppo.minibatch_steps == 6 and avoid.ppo == replace(cpu.ppo, minibatch_steps=8)
 
 
-def _fake_checkpoint(path, fmt, preset_name, overrides):
+def _fake_checkpoint(path, fmt, preset_name, overrides, **extra):
+    """A checkpoint's config keys, without networks (``extra``: further keys)."""
     from semloco.rl.train import save_checkpoint
 
     save_checkpoint(path, {"format": fmt, "preset": preset_name, "overrides": overrides, "ablation": None,
-                           "seed": 0, "stage": 0, "trainer": {}})
+                           "seed": 0, "stage": 0, "trainer": {}, **extra})
     return path
 
 
@@ -323,12 +324,41 @@ def test_a_format_1_checkpoint_of_a_cpu_preset_keeps_the_whole_schedule_it_train
     # a format-2 checkpoint is read as saved: the preset's 6 steps
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 2, preset_name, []))
     assert ck["overrides"] == [] and checkpoint_config(ck).ppo.minibatch_steps == 6
+    # a run of the old preset with fewer minibatch slots than the new preset's 6 steps still builds
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "d.pt", 1, preset_name, ["ppo.epochs=1"]))
+    assert checkpoint_config(ck).ppo.update_steps == 4
+
+
+def test_resuming_a_format_1_cpu_checkpoint_trains_on_with_its_whole_schedule(tmp_path, monkeypatch):
+    import semloco.rl.train as train_mod
+
+    path = _fake_checkpoint(tmp_path / "latest.pt", 1, "cpu", ["stages.0.max_minutes=3"], stage_elapsed_s=10.0,
+                            total_iterations=2, steps_before_stage=0, summary={"stages": {}})
+    seen = {}
+    monkeypatch.setattr(train_mod, "train", lambda cfg, out, **kw: seen.update(cfg=cfg, **kw) or {"stages": {}})
+    train_mod.main(["--resume", str(path), "--set", "stages.0.max_minutes=4", "--no-progress", "--logger", "none"])
+    assert seen["cfg"].ppo.update_steps == 8 and seen["cfg"].stages[0].max_minutes == 4
+    # what the resumed run's checkpoints record: the upgrade's override first, then the run's
+    assert seen["overrides"] == ["ppo.minibatch_steps=None", "stages.0.max_minutes=3", "stages.0.max_minutes=4"]
+    assert seen["resume"]["format"] == 2
+
+
+def test_a_slim_copy_of_a_format_1_checkpoint_is_format_2_and_upgraded_once(tmp_path):
+    from semloco.rl.train import read_checkpoint, slim_checkpoint
+
+    trainer = {"actor": {}, "critic": {}, "policy": {}, "iterations": 1, "env_steps": 64, "optimizer": {}}
+    slim = slim_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu", ["seed=1"], trainer=trainer),
+                           tmp_path / "slim.pt")
+    raw = load_checkpoint(slim)
+    assert raw["format"] == 2 and raw["slim"] and "optimizer" not in raw["trainer"]
+    assert raw["overrides"] == read_checkpoint(slim)["overrides"] == ["ppo.minibatch_steps=None", "seed=1"]
 
 
 def test_format_1_checkpoints_of_cpu_avoid_and_smoke_read_with_the_schedule_they_trained(tmp_path):
     from semloco.rl.train import checkpoint_config, read_checkpoint
 
-    # cpu-avoid pins 8 steps now; its format-1 runs took the whole 2 × 4, the same 8
+    # cpu-avoid pins 8 steps now; its format-1 runs took the whole 2 × 4, the same 8 (so only the
+    # overrides tell whether the upgrade ran)
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu-avoid", []))
     cfg = checkpoint_config(ck)
     assert ck["overrides"] == ["ppo.minibatch_steps=None"] and cfg.ppo.update_steps == 8
@@ -350,6 +380,7 @@ def test_the_readmes_policies_read_with_the_schedule_they_trained():
     from semloco.rl.train import checkpoint_config, read_checkpoint
 
     folder = Path(__file__).resolve().parents[1] / "docs" / "checkpoints"
-    for name in ("cpu_long_virtual.pt", "stage1_touchdown_footholds_cmd.pt"):  # run 3, E8
-        cfg = checkpoint_config(read_checkpoint(folder / name))
-        assert cfg.ppo.minibatch_steps is None and cfg.ppo.epochs * cfg.ppo.minibatches == 8
+    # run 3, E8 (trained as the cpu preset with the overrides cpu-avoid now holds), E7
+    for name in ("cpu_long_virtual.pt", "stage1_touchdown_footholds_cmd_4M.pt", "stage1_touchdown_footholds_cmd.pt"):
+        ck = read_checkpoint(folder / name)
+        assert ck["overrides"][0] == "ppo.minibatch_steps=None" and checkpoint_config(ck).ppo.update_steps == 8

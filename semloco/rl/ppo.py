@@ -107,7 +107,8 @@ class PPOConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.minibatch_steps is not None and not 1 <= self.minibatch_steps <= self.epochs * self.minibatches:
             raise ValueError(f"minibatch_steps must lie in [1, epochs × minibatches = {self.epochs * self.minibatches}] "
-                             f"or be None, got {self.minibatch_steps}")
+                             f"or be None, got {self.minibatch_steps} (a preset's minibatch_steps stays when epochs "
+                             f"or minibatches change: set ppo.minibatch_steps too, None for every step)")
         if not self.critic_coeff > 0:  # the loss's critic term would vanish (TorchRL drops it at 0)
             raise ValueError(f"critic_coeff must be > 0 (the critic trains with the policy), got {self.critic_coeff}")
         if not self.max_importance_weight >= 1.0:
