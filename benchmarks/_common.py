@@ -194,5 +194,6 @@ def random_network_inputs(n: int) -> tuple[torch.Tensor, ...]:
     from semloco.geometry import MAP_SHAPE
     from semloco.rl import observation as ob
 
-    return (torch.randn(n, 3), torch.randn(n, 13), torch.randn(n, ob.PROPRIO_ENV_DIM),
+    parts = dict(ob.OBS_PARTS)
+    return (torch.randn(n, parts["command"]), torch.randn(n, parts["behaviour"]), torch.randn(n, ob.PROPRIO_ENV_DIM),
             torch.randn(n, ob.CRITIC_STATE_DIM), torch.randn(n, 2, *MAP_SHAPE))

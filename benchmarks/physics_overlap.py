@@ -2,6 +2,7 @@
 
     python benchmarks/physics_overlap.py                 # cpu preset, stage 1, N = 256 in two halves
     python benchmarks/physics_overlap.py --steps 40 --rounds 7
+    python benchmarks/physics_overlap.py --check         # the split step gives env.step's tensordicts
 
 In the trainer's collection the transforms and the policy run in the main thread while MuJoCo's
 second core waits, and MuJoCo's rollout waits for them in turn. A pipelined collector would step
@@ -64,16 +65,40 @@ def halves_in_turn(envs, tds, start: int, steps: int):
 
 
 def halves_pipelined(envs, tds, start: int, steps: int, pool: ThreadPoolExecutor):
+    """``steps`` steps of each half, as many as :func:`halves_in_turn` takes: B's physics runs half a
+    step ahead of its transforms, so the first one runs alone (the pipeline's fill)."""
     (a, b), (td_a, td_b) = envs, tds
-    pending_b = base_step(b, td_b)  # B's physics runs ahead of its transforms by half a step
+    pending_b = base_step(b, td_b)
     for i in range(start, start + steps):
+        last = i == start + steps - 1
         physics_a = pool.submit(base_step, a, td_a)
         td_b = finish_step(b, *pending_b, i + 1)
         done_a = physics_a.result()
-        physics_b = pool.submit(base_step, b, td_b)
+        physics_b = None if last else pool.submit(base_step, b, td_b)
         td_a = finish_step(a, *done_a, i + 1)
-        pending_b = physics_b.result()
-    return [td_a, finish_step(b, *pending_b, start + steps + 1)]
+        if physics_b is not None:
+            pending_b = physics_b.result()
+    return [td_a, td_b]
+
+
+def check_split_step(task, n: int = 8, steps: int = 12) -> None:
+    """:func:`base_step` then :func:`finish_step` against ``env.step``: two envs of the same task and
+    seed, the same actions, every entry equal at every step (raises otherwise)."""
+    whole, split = (make_env(replace(task, env=replace(task.env, num_envs=n))) for _ in range(2))
+    td_whole, td_split = whole.reset(), split.reset()
+    for i in range(steps):
+        td_whole["action"] = td_split["action"] = stepping_action(i, n)
+        td_whole = whole.step_mdp(whole.step(td_whole))
+        td_split = finish_step(split, *base_step(split, td_split), i + 1)
+        keys = set(td_whole.keys(True, True)) - {"action"}
+        if keys != set(td_split.keys(True, True)) - {"action"}:
+            raise SystemExit(f"step {i}: the split step's keys differ from env.step's")
+        differ = sorted(str(k) for k in keys if not torch.equal(td_whole[k], td_split[k]))
+        if differ:
+            raise SystemExit(f"step {i}: the split step differs from env.step in {differ}")
+    for env in (whole, split):
+        env.close()
+    print(f"the split step equals env.step in every entry, {steps} steps of {n} envs")
 
 
 def main():
@@ -82,6 +107,7 @@ def main():
     p.add_argument("--num-envs", type=int, default=256, help="N (even): the halves hold N/2 each")
     p.add_argument("--steps", type=int, default=30, help="steps per round")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--check", action="store_true", help="only check that the split step equals env.step")
     a = p.parse_args()
     if a.num_envs < 2 or a.num_envs % 2:
         raise SystemExit(f"--num-envs: must be even and >= 2, got {a.num_envs}")
@@ -89,6 +115,8 @@ def main():
         raise SystemExit("--steps and --rounds must be >= 1")
     torch.set_num_threads(1)
     cfg, task = task_from_arguments(a)
+    if a.check:
+        return check_split_step(task)
 
     def build(n, nthread):
         env = make_env(replace(task, env=replace(task.env, num_envs=n, nthread=nthread)))
