@@ -27,9 +27,9 @@ from semloco.rl.task import make_env
 from semloco.rl.transforms import MultiplicativeReward
 
 
-def branchless_clean(name: str, value: torch.Tensor) -> torch.Tensor:
-    """A term's non-finite values replaced by 0 on every call (no branch on the data, no count)."""
-    return torch.where(torch.isfinite(value), value, torch.zeros_like(value))
+def branchless_clean(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The terms' non-finite values replaced by 0 on every call (no branch on the data, no count)."""
+    return {name: torch.where(torch.isfinite(v), v, torch.zeros_like(v)) for name, v in values.items()}
 
 
 def main():

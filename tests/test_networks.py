@@ -134,3 +134,46 @@ def test_the_activation_option_reaches_every_hidden_layer(name, module, encoder)
         torch.testing.assert_close(actor.encoder(maps), expected)
     with pytest.raises(ValueError, match="activation"):
         NetworkConfig(activation="tanh")
+
+
+def test_the_policy_writes_its_outputs_without_tensordict_conversion(monkeypatch):
+    """The policy's modules set their tensors directly (``TensorOutputModule``): the same keys,
+    numbers and state-dict names as TensorDictModule's path, and no ``TensorDict.from_any`` call."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from semloco.rl import observation as ob
+    from semloco.rl.networks import TensorOutputModule, make_actor
+
+    torch.manual_seed(0)
+    actor = Actor(NET)
+    policy = make_actor(actor)
+    n = 5
+    td = TensorDict({ob.OBS_COMMAND: torch.randn(n, 3), ob.OBS_BEHAVIOUR: torch.randn(n, 13),
+                     ob.OBS_PROPRIO: torch.randn(n, ob.PROPRIO_ENV_DIM), ob.OBS_MAPS: torch.randn(n, 2, *MAP_SHAPE)}, [n])
+    reference = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw", "lin_vel_estimate", "map_features"],
+                                 method="forward_with_features")
+    expected = reference(td.clone())
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("TensorDict.from_any was called")
+
+    monkeypatch.setattr(TensorDict, "from_any", refuse)
+    out = policy(td.clone())
+    for key in ("loc_raw", "lin_vel_estimate", "map_features"):
+        assert torch.equal(out[key], expected[key])
+    assert {"loc", "scale", "action", "action_log_prob"} <= set(out.keys())
+    plain = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw"])
+    assert list(TensorOutputModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw"]).state_dict()) == \
+        list(plain.state_dict())
+
+
+def test_a_tensor_output_module_hands_other_outputs_to_tensordict():
+    """Outputs that are not plain tensors (here a dict) take TensorDictModule's conversion."""
+    from tensordict import TensorDict
+
+    from semloco.rl.networks import TensorOutputModule
+
+    module = TensorOutputModule(lambda x: {"double": 2 * x}, in_keys=["x"], out_keys=["nested"])
+    out = module(TensorDict({"x": torch.ones(3, 2)}, [3]))
+    assert torch.equal(out["nested", "double"], torch.full((3, 2), 2.0))

@@ -87,6 +87,50 @@ def test_multiplicative_reward_guards_nan_and_checks_shapes():
         tr._step(TensorDict({"action": torch.zeros(2, 12)}, [2]), _state(2, torch.Generator().manual_seed(1)))
 
 
+def test_the_nan_guard_counts_each_term_and_leaves_the_others_as_they_are():
+    """One non-finite check per group of terms; where it trips, every term is cleaned and counted
+    on its own, and the finite ones keep their values."""
+    terms = (R.RewardTerm(R.joint_torque_l2, 1.0, ("torque",)), R.RewardTerm(R.joint_vel_l2, 1.0, ("joint_vel",)),
+             R.RewardTerm(R.action_rate_l2, 1.0, ("action", "previous_action")))
+    tr = MultiplicativeReward(R.RewardConfig(primary=(), penalties=terms))
+    nxt = _state(3, torch.Generator().manual_seed(2))
+    nxt[keys.JOINT_TORQUE][0, 0] = float("inf")
+    nxt[keys.JOINT_VEL][1, 3] = float("nan")
+    nxt[keys.JOINT_VEL][2, 3] = float("nan")
+    vel = nxt[keys.JOINT_VEL].clone()
+    out = tr._step(TensorDict({"action": torch.ones(3, 12)}, [3]), nxt)
+    assert tr.nan_counts == {"joint_torque_l2": 1, "joint_vel_l2": 2, "action_rate_l2": 0}
+    torque = out["reward_terms", "joint_torque_l2"][:, 0]
+    assert torque[0].item() == 0.0 and torque[1].item() == pytest.approx(float(nxt[keys.JOINT_TORQUE][1].square().sum()))
+    joint = out["reward_terms", "joint_vel_l2"][:, 0]
+    assert joint[1].item() == 0.0 and joint[2].item() == 0.0
+    assert joint[0].item() == pytest.approx(float(vel[0].square().sum()))
+    assert torch.equal(out["reward_terms", "action_rate_l2"][:, 0], torch.full((3,), 12.0))
+
+
+def test_heading_velocity_rotates_by_yaw_only_and_reads_the_envs_yaw():
+    """Base tilted by pitch under a yaw of 0.6 rad: the body-frame velocity goes to world by the
+    whole rotation and back by the yaw alone; the yaw of ``keys.BASE_POSE`` gives the same numbers."""
+    from semloco.geometry import quat_rotate, quat_to_rpy
+    from semloco.rl.commands import heading_velocity
+
+    yaw, pitch = 0.6, 0.3
+    q_yaw = torch.tensor([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    q_pitch = torch.tensor([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+    w1, v1, w2, v2 = q_yaw[0], q_yaw[1:], q_pitch[0], q_pitch[1:]
+    quat = torch.cat([(w1 * w2 - v1 @ v2)[None], w1 * v2 + w2 * v1 + torch.linalg.cross(v1, v2)])[None]
+    body = torch.tensor([[0.5, 0.0, 0.0]])
+    td = TensorDict({keys.BASE_QUAT: quat, keys.BASE_LIN_VEL: body, keys.BASE_ANG_VEL: torch.tensor([[0.0, 0.0, 0.2]])}, [1])
+    lin, ang = heading_velocity(td)
+    # body x under pitch θ points (cos θ, 0, -sin θ) in the yawed frame: heading-frame xy (0.5 cos θ, 0)
+    assert lin[0].tolist() == pytest.approx([0.5 * math.cos(pitch), 0.0], abs=1e-6)
+    assert ang[0].item() == pytest.approx(0.2 * math.cos(pitch), abs=1e-6)
+    td[keys.BASE_POSE] = torch.cat([torch.zeros(1, 2), quat_to_rpy(quat)[:, 2:]], -1)
+    lin_pose, ang_pose = heading_velocity(td)
+    assert torch.equal(lin_pose, lin) and torch.equal(ang_pose, ang)
+    assert quat_rotate(quat, body)[0, 2].item() == pytest.approx(-0.5 * math.sin(pitch), abs=1e-6)
+
+
 def test_reward_is_batched_consistently():
     g = torch.Generator().manual_seed(3)
     nxt = _state(6, g)

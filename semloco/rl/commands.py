@@ -207,13 +207,16 @@ def heading_velocity(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     """Base linear velocity in the heading frame ``[N, 2]`` and yaw rate ``[N]`` from the raw state.
 
     The body-frame velocity is rotated to world and back by yaw only, so it is the velocity the
-    command (heading frame) speaks of even when the base pitches or rolls.
+    command (heading frame) speaks of even when the base pitches or rolls. The yaw is the env's
+    ``keys.BASE_POSE`` entry where the env wrote one (the same number as from the quaternion, and
+    the reward, the command and the density curriculum each call this on every step).
     """
     from semloco.geometry import quat_rotate, quat_to_rpy
 
     quat = td.get(keys.BASE_QUAT)
     world = quat_rotate(quat, td.get(keys.BASE_LIN_VEL))
-    yaw = quat_to_rpy(quat)[..., 2]
+    pose = td.get(keys.BASE_POSE, None)
+    yaw = quat_to_rpy(quat)[..., 2] if pose is None else pose[..., 2]
     lin = rotate_2d(world[..., :2], -yaw)
     ang_world = quat_rotate(quat, td.get(keys.BASE_ANG_VEL))
     return lin, ang_world[..., 2]

@@ -332,15 +332,37 @@ MAP_FEATURES = "map_features"
 """The actor's CNN features ``[N, F]``, written by the policy for a critic that reads them."""
 
 
+class TensorOutputModule(TensorDictModule):
+    """A :class:`~tensordict.nn.TensorDictModule` whose module returns plain tensors, written into
+    the input tensordict as they are.
+
+    TensorDictModule passes every output through ``TensorDict.from_any``, which, for a tensor, ends by
+    asking ``importlib`` whether pandas is installed when it is not (a search of ``sys.path``): about
+    0.1 ms per output, 0.6 ms of a policy call of 4.6 ms over 256 envs, on every step it collects
+    and every minibatch the loss runs. Outputs other than tensors, or a module that writes into a
+    new tensordict, go through TensorDictModule's own path. Same parameters and state-dict keys.
+    """
+
+    def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
+        out_keys = self.out_keys_source if out_keys is None else out_keys
+        if (tensordict_out is not None or self.inplace is not True or len(tensors) != len(out_keys)
+                or not all(type(t) is torch.Tensor or isinstance(t, nn.Parameter) for t in tensors)):
+            return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
+        for key, tensor in zip(out_keys, tensors):
+            if key != "_":
+                tensordict.set(key, tensor)
+        return tensordict
+
+
 def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -> ProbabilisticActor:
     """The TorchRL policy: Gaussian over actions with a learned state-independent std.
 
     Reads ``actor.in_keys`` (:func:`actor_in_keys`); writes ``loc``, ``scale``, ``action``, the log-probability,
     ``lin_vel_estimate`` and :data:`MAP_FEATURES`.
     """
-    core = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw", LIN_VEL_ESTIMATE, MAP_FEATURES],
+    core = TensorOutputModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw", LIN_VEL_ESTIMATE, MAP_FEATURES],
                             method="forward_with_features")
-    scale = TensorDictModule(AddStateIndependentNormalScale(num_actions, scale_mapping="exp",
+    scale = TensorOutputModule(AddStateIndependentNormalScale(num_actions, scale_mapping="exp",
                                                             init_value=init_log_std),
                              in_keys=["loc_raw"], out_keys=["loc", "scale"])
     return ProbabilisticActor(

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
@@ -147,8 +147,9 @@ def scale_maps(maps: torch.Tensor, config: ObservationConfig) -> torch.Tensor:
     """Maps ``[N, 2, 30, 24]`` as the network sees them: scaled, clipped elevation; semantic as is."""
     if config.blind:
         return torch.zeros_like(maps)
-    elevation = maps[:, 0].clamp(0.0, config.elevation_clip) * config.elevation_scale
-    return torch.stack([elevation, maps[:, 1]], 1)
+    out = maps.clone()  # one copy, the elevation channel scaled in place (a stack of the two took 1.5×)
+    out[:, 0].clamp_(0.0, config.elevation_clip).mul_(config.elevation_scale)
+    return out
 
 
 class PrivilegedObservation(Transform):
@@ -246,17 +247,22 @@ class MultiplicativeReward(Transform):
         self._air_steps = torch.where(contact, torch.zeros_like(self._air_steps), self._air_steps + 1)
         return landed.float()
 
-    def _clean(self, name: str, value: torch.Tensor) -> torch.Tensor:
-        """``value`` with its non-finite entries replaced by 0, counted in ``nan_counts[name]``."""
-        bad = ~torch.isfinite(value)
-        if bad.any():
+    def _clean(self, values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``values`` (term name → ``[N]``) with non-finite entries replaced by 0, counted in
+        ``nan_counts[name]``. One test for the whole group: on a step without any (the rule), three
+        operations instead of three per term."""
+        if not values or bool(torch.isfinite(torch.stack(list(values.values()))).all()):
+            return values
+        out = {}
+        for name, value in values.items():
+            bad = ~torch.isfinite(value)
             self.nan_counts[name] += int(bad.sum())
-            value = torch.where(bad, torch.zeros_like(value), value)
-        return value
+            out[name] = torch.where(bad, torch.zeros_like(value), value)
+        return out
 
     def _evaluate(self, ctx: "_Context", n: int, clean=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """The reward ``[N]`` and every weighted term; ``clean(name, value)`` replaces a term's
-        non-finite values (default :meth:`_clean`)."""
+        """The reward ``[N]`` and every weighted term; ``clean(values)`` replaces the non-finite
+        values of a group's terms (name → ``[N]``; default :meth:`_clean`)."""
         clean = clean or self._clean
         primary, terms = weighted_sum(self.config.primary, ctx, n, clean)
         penalty, penalty_terms = weighted_sum(self.config.penalties, ctx, n, clean)
@@ -272,8 +278,8 @@ class MultiplicativeReward(Transform):
         reward, terms = self._evaluate(self.context(next_tensordict, action, self._touchdown(next_tensordict)), n)
         self._previous_action = action.clone()
         next_tensordict.set("reward", reward[:, None])
-        for name, v in terms.items():
-            next_tensordict.set((REWARD_TERMS, name), v[:, None])
+        next_tensordict.set(REWARD_TERMS, TensorDict({name: v[:, None] for name, v in terms.items()},
+                                                     batch_size=next_tensordict.batch_size))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -302,17 +308,22 @@ class MultiplicativeReward(Transform):
 
 def weighted_sum(group, ctx, n: int, clean) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Σ w · term over the reward terms ``group`` evaluated on ``ctx``, ``[N]``, and each weighted
-    term; a term of weight 0 is not evaluated (its entry is zeros). ``clean(name, value)`` handles
-    non-finite values."""
+    term; a term of weight 0 is not evaluated (its entry is zeros). ``clean(values)`` handles the
+    non-finite values of the evaluated terms (name → ``[N]``, returns the same)."""
+    values = {}
+    for term in group:
+        if term.weight != 0:
+            value = term.function(*[ctx[i] for i in term.inputs], **term.params)
+            if value.shape != (n,):
+                raise ValueError(f"reward term {term.name} returned shape {tuple(value.shape)}, expected ({n},)")
+            values[term.name] = value
+    values = clean(values)
     acc, terms = torch.zeros(n), {}
     for term in group:
         if term.weight == 0:
             terms[term.name] = torch.zeros(n)
             continue
-        value = term.function(*[ctx[i] for i in term.inputs], **term.params)
-        if value.shape != (n,):
-            raise ValueError(f"reward term {term.name} returned shape {tuple(value.shape)}, expected ({n},)")
-        terms[term.name] = term.weight * clean(term.name, value)
+        terms[term.name] = term.weight * values[term.name]
         acc = acc + terms[term.name]
     return acc, terms
 
