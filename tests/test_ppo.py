@@ -157,18 +157,14 @@ def test_one_critic_pass_per_state_gives_torchrl_gae_on_collected_data(critic_ma
     try:
         data = next(trainer._iterator).copy()
         assert data["next", "truncated"][:, :-1].any()  # 5-step episodes: resets inside the batch
-        ref, beside, chunked = data.clone(), data.clone(), data.clone()
+        ref, beside = data.clone(), data.clone()
         trainer.gae(data)
         trainer.gae(beside, ThreadPoolExecutor(1))  # half the envs' critic pass in another thread
-        trainer.gae.value_chunk = 7  # passes of 7 rows, the last one shorter
-        assert data.numel() % 7 and data.numel() > 7
-        trainer.gae(chunked)
         with torch.no_grad():
             GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.lmbda, value_network=trainer.value, average_gae=False)(ref)
         for key in ("state_value", ("next", "state_value"), "advantage", "value_target"):
             assert torch.allclose(data[key], ref[key], atol=1e-6), key
             assert torch.equal(beside[key], data[key]), key
-            assert torch.allclose(chunked[key], data[key], atol=1e-6), key
     finally:
         trainer.close()
 

@@ -161,19 +161,9 @@ class Advantage:
         data.set(("next", "state_value"), next_value)
         return self.gae(data)
 
-    value_chunk: int = 1536
-    """Rows per critic pass over the batch's states. On a CPU a pass over 3 072 rows of the cpu
-    preset's critic (half a batch, one thread) took 1.2–1.4× as long as two passes of 1 536: the
-    maps and the CNN's activations of a smaller pass stay in cache. The values are the same."""
-
     @torch.no_grad()  # also in a worker thread (grad mode is per thread)
     def _values(self, states: TensorDictBase) -> torch.Tensor:
-        flat = states.reshape(-1)
-        c = self.value_chunk
-        if flat.shape[0] <= c:
-            return self.value_module(states).get("state_value")
-        parts = [self.value_module(flat[i:i + c]).get("state_value") for i in range(0, flat.shape[0], c)]
-        return torch.cat(parts).reshape(*states.shape, -1)
+        return self.value_module(states).get("state_value")
 
 
 def make_advantage(value_module, ppo: PPOConfig, collected_features: bool = True) -> Advantage:
