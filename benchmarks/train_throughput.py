@@ -119,7 +119,9 @@ class _LegacyCritic(nn.Module):
 class LegacyTrainer(PPOTrainer):
     """:class:`PPOTrainer` as it was before issue 13 (same networks and hyper-parameters): TorchRL's GAE
     over the root and next halves, functional ``ClipPPOLoss`` plus a second estimator pass, a copy
-    per minibatch, for-loop Adam, normalisers fed the whole O_t, a collector that clones its batch."""
+    per minibatch, for-loop Adam, normalisers fed the whole O_t, a collector that clones its batch.
+    It shares today's env, transforms and policy modules (``make_actor``), so their later cuts (the
+    native kernels, the fifteenth pass's per-call ones) are in both columns of ``--profile``."""
 
     def __init__(self, task, ppo, networks):
         from torchrl.collectors import Collector

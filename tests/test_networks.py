@@ -163,9 +163,10 @@ def test_the_policy_writes_its_outputs_without_tensordict_conversion(monkeypatch
     for key in ("loc_raw", "lin_vel_estimate", "map_features"):
         assert torch.equal(out[key], expected[key])
     assert {"loc", "scale", "action", "action_log_prob"} <= set(out.keys())
-    plain = TensorDictModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw"])
-    assert list(TensorOutputModule(actor, in_keys=actor.in_keys, out_keys=["loc_raw"]).state_dict()) == \
-        list(plain.state_dict())
+    assert isinstance(policy.module[0].module[0], TensorOutputModule)
+    # the names the checkpoints store the policy under (written before TensorOutputModule existed)
+    assert {"module.0.module.0.module.normalizer.mean", "module.0.module.0.module.estimator.0.weight",
+            "module.0.module.1.module.state_independent_scale"} <= set(policy.state_dict())
 
 
 def test_a_tensor_output_module_hands_other_outputs_to_tensordict():

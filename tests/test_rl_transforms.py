@@ -128,6 +128,10 @@ def test_heading_velocity_rotates_by_yaw_only_and_reads_the_envs_yaw():
     td[keys.BASE_POSE] = torch.cat([torch.zeros(1, 2), quat_to_rpy(quat)[:, 2:]], -1)
     lin_pose, ang_pose = heading_velocity(td)
     assert torch.equal(lin_pose, lin) and torch.equal(ang_pose, ang)
+    # the pose's yaw is the one used: a pose turned by a further 90° turns the heading frame with it
+    td[keys.BASE_POSE][:, 2] += math.pi / 2
+    lin_turned, _ = heading_velocity(td)
+    assert lin_turned[0].tolist() == pytest.approx([0.0, -0.5 * math.cos(pitch)], abs=1e-6)
     assert quat_rotate(quat, body)[0, 2].item() == pytest.approx(-0.5 * math.sin(pitch), abs=1e-6)
 
 

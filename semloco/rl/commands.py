@@ -208,8 +208,10 @@ def heading_velocity(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
 
     The body-frame velocity is rotated to world and back by yaw only, so it is the velocity the
     command (heading frame) speaks of even when the base pitches or rolls. The yaw is the env's
-    ``keys.BASE_POSE`` entry where the env wrote one (the same number as from the quaternion, and
-    the reward, the command and the density curriculum each call this on every step).
+    ``keys.BASE_POSE`` entry where the tensordict has one (the reward, the command and the density
+    curriculum each call this on every step): ``Go2Env`` computes it from the same quaternion by the
+    same formula, so it must be the pose of ``keys.BASE_QUAT``; a transform that changes the
+    quaternion (IMU noise, say) would have to change the pose as well.
     """
     from semloco.geometry import quat_rotate, quat_to_rpy
 
