@@ -121,13 +121,19 @@ def test_bad_overrides_are_named():
 
 @pytest.mark.slow
 def test_smoke_preset_return_and_forward_velocity_rise(tmp_path):
+    """The smoke preset's training entry point, its stages ended by env steps instead of its
+    minute: the same 60 iterations of stage 1 on any machine, however slow at the moment (a stage
+    of one minute got 24 iterations in a VM stall, too few for the return to rise)."""
     out = tmp_path / "smoke"
+    budget = ["--set", "stages.0.max_minutes=30", "--set", "stages.0.max_env_steps=61440",
+              "--set", "stages.1.max_minutes=30", "--set", "stages.1.max_env_steps=8192"]
     subprocess.run([sys.executable, "-m", "semloco.rl.train", "--preset", "smoke", "--out", str(out),
-                    "--no-progress", "--seed", "0"], check=True, capture_output=True, timeout=600)
+                    "--no-progress", "--seed", "0", *budget], check=True, capture_output=True, timeout=900)
     assert (out / "virtual.pt").exists() and (out / "rigid.pt").exists()
     assert list((out / "tb").glob("events.out.tfevents.*"))
     rows = [r for r in csv.DictReader(open(out / "metrics.csv")) if r["stage"] == "virtual"]
     assert {"iteration", "env_steps", "episode_return", "reward/velocity_tracking_exp"} <= rows[0].keys()
+    assert len(rows) == 60
     k = max(3, len(rows) // 4)
     mean = lambda rs, key: sum(float(r[key]) for r in rs) / len(rs)  # noqa: E731
     assert mean(rows[-k:], "forward_velocity") > mean(rows[:k], "forward_velocity")
