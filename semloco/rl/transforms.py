@@ -147,7 +147,7 @@ def scale_maps(maps: torch.Tensor, config: ObservationConfig) -> torch.Tensor:
     """Maps ``[N, 2, 30, 24]`` as the network sees them: scaled, clipped elevation; semantic as is."""
     if config.blind:
         return torch.zeros_like(maps)
-    out = maps.clone()  # one copy, the elevation channel scaled in place (a stack of the two took 1.5×)
+    out = maps.clone()  # one copy, the elevation channel scaled in place (a stack of the two took 1.3–1.6×)
     out[:, 0].clamp_(0.0, config.elevation_clip).mul_(config.elevation_scale)
     return out
 
