@@ -564,3 +564,95 @@ def test_worker_tasks_give_each_process_its_envs_and_seeds_the_sensor_noise_incl
     assert [p.seed for p in parts] == [7, 1007]
     assert [p.env.seed for p in parts] == [3, 1003]
     assert [p.sensor.seed for p in parts] == [5, 1005]  # else every process draws the same map noise
+
+
+@pytest.mark.parametrize("critic_maps", ["own", "actor"])
+def test_the_collector_stores_what_the_learner_reads_as_torchrl_collects_it(critic_maps, monkeypatch):
+    """The in-process collector keeps the learner's keys, each equal to the bit to what TorchRL's
+    own collector gathers in a trainer of the same config, and drops the rest: the next step's
+    policy maps (unless the critic reads them), the root copy of the reward terms, the policy's
+    intermediate outputs (v̂; the map features, unless the critic reads them)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from semloco.rl import ppo
+
+    def plain_collector(self):
+        self.env = ppo.make_env(self.task)
+        return Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
+                         exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+
+    torch.manual_seed(5)
+    ours, _ = _tiny_trainer(critic_maps)
+    monkeypatch.setattr(ppo.PPOTrainer, "_make_collector", plain_collector)
+    torch.manual_seed(5)
+    plain, _ = _tiny_trainer(critic_maps)
+    try:
+        torch.manual_seed(6)
+        data = next(ours._iterator)
+        torch.manual_seed(6)
+        ref = next(plain._iterator)
+        stored = set(data.keys(True, True))
+        assert stored < set(ref.keys(True, True))
+        for key in stored:
+            assert torch.equal(data[key], ref[key]), key
+        reads_maps = critic_maps == "actor"
+        assert (("next", ob.OBS_MAPS) in stored) == reads_maps
+        assert ("map_features" in stored) == reads_maps
+        for key in (("reward_terms", "primary"), "loc_raw", "lin_vel_estimate"):
+            assert key not in stored
+        assert (ob.CRITIC_MAPS in stored) == (("next", ob.CRITIC_MAPS) in stored) == (not reads_maps)
+        for key in (ob.OBS_MAPS, "action", "action_log_prob", "loc", "scale", ("next", "reward_terms", "primary"),
+                    ("next", "truncated")):
+            assert key in stored, key
+    finally:
+        ours.close()
+        plain.close()
+
+
+def test_the_storing_collector_refuses_keys_a_step_lacks_and_compact_obs():
+    from semloco.rl.ppo import StoringCollector
+
+    trainer, _ = _tiny_trainer()
+    try:
+        with pytest.raises(KeyError, match="no_such_key"):
+            StoringCollector(trainer.env, trainer.policy, stored_keys=["action", ("next", "no_such_key")],
+                             frames_per_batch=trainer.frames_per_batch, total_frames=-1,
+                             auto_register_policy_transforms=False)
+        with pytest.raises(ValueError, match="compact_obs"):
+            StoringCollector(trainer.env, trainer.policy, stored_keys=["action"], compact_obs=True,
+                             frames_per_batch=trainer.frames_per_batch, total_frames=-1,
+                             auto_register_policy_transforms=False)
+    finally:
+        trainer.close()
+
+
+def test_the_normalisers_learn_the_batch_the_same_with_the_critics_thread_or_without(one_torch_thread):
+    """``_update_normalizers`` on fresh statistics: the actor's mean is the batch's mean of O_t's
+    vector part (v̂ from the estimator), the critic's that of its inputs; with the critic's thread
+    (half of v̂ estimated there) the statistics are the same to the bit."""
+    beside, _ = _tiny_trainer("own")
+    alone, _ = _tiny_trainer("own", ("ppo.critic_beside_actor=false",))
+    try:
+        assert beside._critic_beside and not alone._critic_beside
+        alone.actor_net.load_state_dict(beside.actor_net.state_dict())
+        data = next(beside._iterator).copy()
+        proprio = data[ob.OBS_PROPRIO].reshape(-1, ob.PROPRIO_ENV_DIM)
+        with torch.no_grad():
+            v_hat = alone.actor_net.estimate_velocity(proprio)  # with the statistics before the update
+        for trainer in (beside, alone):
+            for n in (trainer.actor_net.normalizer, trainer.critic_net.normalizer):
+                n.count.zero_()
+            trainer._update_normalizers(data)
+        a, c = beside.actor_net, beside.critic_net
+        parts = [data[k].reshape(-1, data[k].shape[-1]) for k in (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR)]
+        assert torch.allclose(a.normalizer.mean, torch.cat(parts + [v_hat, proprio], -1).mean(0), atol=1e-5)
+        critic_state = data[ob.CRITIC_STATE].reshape(-1, ob.CRITIC_STATE_DIM)
+        assert torch.allclose(c.normalizer.mean, torch.cat(parts + [proprio, critic_state], -1).mean(0), atol=1e-5)
+        assert int(a.normalizer.count) == int(c.normalizer.count) == data.numel()
+        for mine, theirs in ((a.normalizer, alone.actor_net.normalizer), (c.normalizer, alone.critic_net.normalizer)):
+            for name in ("mean", "var", "count"):
+                assert torch.equal(getattr(mine, name), getattr(theirs, name)), name
+    finally:
+        beside.close()
+        alone.close()

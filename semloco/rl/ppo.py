@@ -21,6 +21,7 @@ from functools import partial
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import unravel_key
 
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -297,6 +298,48 @@ class TrajectoryEpisodes(EpisodeTracker):
         self.running = {}
 
 
+class StoringCollector(Collector):
+    """TorchRL's single-process :class:`~torchrl.collectors.Collector` that stores only ``stored_keys``
+    of each step (nested keys; the env and the policy still see every key).
+
+    A collected step holds the root and the ``"next"`` copy of every observation, the policy's
+    intermediate outputs and logging data; the learner reads a part of them. The collector stacks
+    the steps it stores into one buffer at the end of a batch, a copy of every leaf; what it does
+    not store it does not copy (the next step's policy maps, the root copy of the reward terms...).
+    Built on the collector's own step-exclusion hook, the one behind its ``compact_obs`` option.
+    """
+
+    def __init__(self, env, policy, *, stored_keys, **kwargs):
+        self.stored_keys = list(stored_keys)
+        super().__init__(env, policy, **kwargs)
+
+    def _setup_compact_obs(self, compact_obs: bool) -> None:
+        if compact_obs:
+            raise ValueError("StoringCollector chooses what it stores itself (stored_keys); compact_obs must be False")
+        self.compact_obs, self._compact_next_keys = False, ()
+
+    def _maybe_make_final_rollout(self, make_rollout: bool):
+        super()._maybe_make_final_rollout(make_rollout)
+        if make_rollout:
+            every = [_key_tuple(k) for k in self._final_rollout.keys(True, True)]
+            stored = [_key_tuple(k) for k in self.stored_keys]
+            missing = [s for s in stored if not any(k[:len(s)] == s for k in every)]
+            if missing:
+                raise KeyError(f"stored_keys not in a collected step: {sorted(map(str, missing))}")
+            self._compact_next_keys = tuple(k for k in every if not any(k[:len(s)] == s for s in stored))
+            self._final_rollout = self._final_rollout.exclude(*self._compact_next_keys)
+
+
+@torch.no_grad()  # in the critic's thread too (grad mode is per thread)
+def _estimate_without_grad(actor: Actor, proprio: torch.Tensor) -> torch.Tensor:
+    return actor.estimate_velocity(proprio)
+
+
+def _key_tuple(key) -> tuple[str, ...]:
+    key = unravel_key(key)
+    return (key,) if isinstance(key, str) else key
+
+
 class PPOTrainer:
     """One training stage: env, networks, loss, optimiser, collector.
 
@@ -348,12 +391,12 @@ class PPOTrainer:
         envs_per_batch = self.num_envs // workers if async_collection else self.num_envs
         self.frames_per_batch = envs_per_batch * ppo.steps_per_env
         self.env = None
-        self.collector = self._make_collector()
-        self._iterator = iter(self.collector)
         self._loss_keys = tuple(dict.fromkeys(
             list(self.actor_net.in_keys) + list(self.value.in_keys) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
+        self.collector = self._make_collector()
+        self._iterator = iter(self.collector)
         self.generator = torch.Generator().manual_seed(task.seed + 17)
         self.episodes = TrajectoryEpisodes() if async_collection else EpisodeTracker(envs_per_batch)
         self.iterations = 0
@@ -384,7 +427,8 @@ class PPOTrainer:
             self.env = make_env(self.task)
             # return_same_td: the batch is the collector's own buffer (no copy of every map per
             # iteration); the next collection overwrites it, after this iteration is done with it.
-            return Collector(self.env, self.policy, return_same_td=True, **common)
+            return StoringCollector(self.env, self.policy, stored_keys=self.stored_keys(), return_same_td=True,
+                                    **common)
         # One env batch per process; env state stays in the workers.
         # Asynchronous: the learner trains while the workers step, so it keeps a core of its own.
         tasks = worker_tasks(self.task, self.workers, reserve=1 if self.async_collection else 0)
@@ -394,6 +438,21 @@ class PPOTrainer:
         if self.async_collection:
             return MultiAsyncCollector(factories, self.policy, **common)
         return MultiSyncCollector(factories, self.policy, **common)
+
+    _METRIC_KEYS = (REWARD_TERMS, ob.LIN_VEL_TARGET, keys.COMMAND, keys.FOOT_SWING, keys.FOOT_OBSTACLE_CONTACT,
+                    keys.BODY_CONTACT)
+    """What :meth:`_batch_metrics` reads of each step's ``"next"`` half."""
+
+    def stored_keys(self) -> list:
+        """The keys of a collected step that the learner reads: the loss's and the critic's inputs at
+        the root, the critic's inputs, reward, flags and logged data at ``"next"`` (a key naming a
+        sub-tensordict keeps all of it). The in-process collector stores these alone."""
+        value_keys = list(self.value.in_keys)
+        root = [k for k in self._loss_keys if k not in ("advantage", "value_target", "state_value", "sample_log_prob")]
+        root += list(getattr(self.value, "optional_keys", []))  # the map features, for a critic that reads them
+        flags = ["reward", "done", "terminated", "truncated"]
+        return list(dict.fromkeys(root + value_keys + [("collector", "traj_ids")]
+                                  + [("next", k) for k in flags + value_keys + list(self._METRIC_KEYS)]))
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -615,11 +674,26 @@ class PPOTrainer:
 
     @torch.no_grad()
     def _update_normalizers(self, data: TensorDictBase) -> None:
+        """Both normalisers' statistics over the batch, v̂ from the updated estimator. With
+        ``critic_beside_actor`` the critic's thread estimates v̂ for half the rows beside this
+        thread's half (the same numbers as one pass), then updates the critic's normaliser."""
         a, c = self.actor_net, self.critic_net
         command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
+        critic_vector = c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
         footholds = data[ob.OBS_FOOTHOLDS] if ob.OBS_FOOTHOLDS in a.in_keys else None
-        a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
-        c.normalizer.update(c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE]))
+        if self._critic_beside and data.shape[0] > 1:
+            half = data.shape[0] // 2
+            pool = self._critic_pool()
+            rest = pool.submit(_estimate_without_grad, a, proprio[half:])
+            critic = pool.submit(c.normalizer.update, critic_vector)
+            v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
+        else:
+            critic, v_hat = None, a.estimate_velocity(proprio)
+        a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
+        if critic is None:
+            c.normalizer.update(critic_vector)
+        else:
+            critic.result()
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:

@@ -1,0 +1,156 @@
+"""What the sixteenth pass cut from a training iteration, each part against its earlier form in the same run.
+
+    python benchmarks/batch_costs.py                 # cpu preset, stage 1, N = 256, one torch thread
+    python benchmarks/batch_costs.py --reps 21 --iterations 12
+
+Three rows, all on the cpu preset's trainer (stage 1, N = 256, one torch thread, the critic's thread on):
+
+* *the batch's stack*: the collector's copy of a batch's 24 steps into its buffer at the end of a
+  collection (``torch.stack(..., out=buffer)``), of the keys the trainer stores now
+  (``PPOTrainer.stored_keys``) against every key of a step (TorchRL's collector). Thread CPU ms,
+  median of ``--reps`` interleaved calls;
+* *the normalisers' update*: ``PPOTrainer._update_normalizers`` now (the critic's thread estimating
+  half of v̂ and updating the critic's statistics beside this thread) against both updates in
+  this thread. Wall-clock ms, as the two threads run at once; interleaved, ``--reps`` each;
+* *whole iterations*: two trainers of the same config, one storing its keys and one with TorchRL's
+  collector storing everything, iterating in turn (``--iterations`` each after one warm-up): the
+  median wall clock of collection and of the update, and the median of the per-pair ratios.
+
+Both forms of the first two rows give the same numbers (checked before timing, or the script stops).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torchrl.collectors import Collector
+
+from _common import interleaved_thread_ms, load_average, machine
+from semloco.rl import ppo
+from semloco.rl.config import preset
+
+
+@torch.no_grad()
+def normalizers_in_one_thread(trainer: ppo.PPOTrainer, data) -> None:
+    """Both normalisers' update in the calling thread (the code before this pass)."""
+    a, c = trainer.actor_net, trainer.critic_net
+    command, behaviour, proprio = data[ppo.ob.OBS_COMMAND], data[ppo.ob.OBS_BEHAVIOUR], data[ppo.ob.OBS_PROPRIO]
+    a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio))
+    c.normalizer.update(c.vector(command, behaviour, proprio, data[ppo.ob.CRITIC_STATE]))
+
+
+def normalizer_state(trainer):
+    return [b.clone() for n in (trainer.actor_net.normalizer, trainer.critic_net.normalizer) for b in n.buffers()]
+
+
+def load_normalizer_state(trainer, state) -> None:
+    for b, s in zip([b for n in (trainer.actor_net.normalizer, trainer.critic_net.normalizer) for b in n.buffers()],
+                    state):
+        b.copy_(s)
+
+
+def interleaved_wall_ms(rows: dict, reps: int) -> dict[str, float]:
+    times = {name: [] for name in rows}
+    for _ in range(reps):
+        for name, fn in rows.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: 1e3 * statistics.median(ts) for name, ts in times.items()}
+
+
+def plain_collector(self):
+    """TorchRL's collector as the trainer made it before (every key stored)."""
+    self.env = ppo.make_env(self.task)
+    return Collector(self.env, self.policy, return_same_td=True, frames_per_batch=self.frames_per_batch,
+                     total_frames=-1, policy_device=self.device, env_device="cpu", storing_device="cpu",
+                     exploration_type=ppo.ExplorationType.RANDOM, auto_register_policy_transforms=False)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--reps", type=int, default=15)
+    p.add_argument("--iterations", type=int, default=8)
+    a = p.parse_args()
+    if a.reps < 1 or a.iterations < 1:
+        raise SystemExit("--reps and --iterations must be >= 1")
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = preset("cpu")
+    task = cfg.stage_task(0)
+    print(f"machine: {machine()}; load average {load_average()}")
+    ours = ppo.PPOTrainer(task, cfg.ppo, cfg.networks)
+    made = ppo.PPOTrainer._make_collector
+    ppo.PPOTrainer._make_collector = plain_collector
+    try:
+        theirs = ppo.PPOTrainer(task, cfg.ppo, cfg.networks)
+    finally:
+        ppo.PPOTrainer._make_collector = made
+    try:
+        every = next(theirs._iterator).clone()
+        steps = [every[:, t].clone() for t in range(every.shape[1])]
+        stored_keys = list(ours.collector._final_rollout.keys(True, True))
+        stored = [s.select(*stored_keys) for s in steps]
+        buffer_every, buffer_stored = every.clone(), every.select(*stored_keys).clone()
+        torch.stack(stored, 1, out=buffer_stored)
+        if not all(torch.equal(buffer_stored[k], every[k]) for k in stored_keys):
+            raise SystemExit("the stack of the stored keys differs from those keys of every key's")
+        print(f"a step's leaves: {len(list(every.keys(True, True)))} (every key), {len(stored[0].keys(True, True))} "
+              f"(stored); numbers per env step: {sum(x[0, 0].numel() for x in every.values(True, True))}, "
+              f"{sum(x[0, 0].numel() for x in buffer_stored.values(True, True))}")
+        stack_rows = interleaved_thread_ms({
+            "stack of the stored keys (now)": lambda: torch.stack(stored, 1, out=buffer_stored),
+            "stack of every key (before)": lambda: torch.stack(steps, 1, out=buffer_every),
+        }, a.reps)
+
+        data = every.copy()
+        start = normalizer_state(ours)
+        ours._update_normalizers(data)
+        now = normalizer_state(ours)
+        load_normalizer_state(ours, start)
+        normalizers_in_one_thread(ours, data)
+        if not all(torch.equal(x, y) for x, y in zip(now, normalizer_state(ours))):
+            raise SystemExit("the two normaliser updates do not give the same numbers")
+
+        def restored(fn):
+            def call():
+                load_normalizer_state(ours, start)
+                fn()
+            return call
+
+        norm_rows = interleaved_wall_ms({
+            "normalisers, v̂ halves and the critic's in its thread (now)": restored(lambda: ours._update_normalizers(data)),
+            "normalisers, all in one thread (before)": restored(lambda: normalizers_in_one_thread(ours, data)),
+        }, a.reps)
+        load_normalizer_state(ours, start)
+
+        parts = {"ours": [], "theirs": []}
+        for i in range(a.iterations + 1):
+            for name, trainer in (("ours", ours), ("theirs", theirs)):
+                m = trainer.iteration()
+                if i:
+                    parts[name].append((m["collect_s"], m["update_s"]))
+    finally:
+        ours.close()
+        theirs.close()
+
+    for title, rows, unit in (("the collector's end-of-batch stack, per iteration", stack_rows, "thread CPU"),
+                              ("the normalisers' update, per iteration", norm_rows, "wall clock")):
+        print(f"\n{title} ({unit} ms, median of {a.reps})")
+        names = list(rows)
+        print(f"  {names[0]:<62} {rows[names[0]]:8.2f} ms   now ÷ before {rows[names[0]] / rows[names[1]]:.2f}")
+        print(f"  {names[1]:<62} {rows[names[1]]:8.2f} ms")
+    print(f"\nwhole iterations, stored keys (now) and every key (before) in turn, {a.iterations} each "
+          f"(wall clock s, medians); load average {load_average()}")
+    for j, part in enumerate(("collection", "update")):
+        mine, other = [x[j] for x in parts["ours"]], [x[j] for x in parts["theirs"]]
+        ratio = statistics.median(x / y for x, y in zip(mine, other))
+        print(f"  {part:<11} now {statistics.median(mine):.3f}  before {statistics.median(other):.3f}  "
+              f"median ratio now ÷ before {ratio:.3f}")
+
+
+if __name__ == "__main__":
+    main()
