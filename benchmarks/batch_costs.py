@@ -3,7 +3,12 @@
     python benchmarks/batch_costs.py                 # cpu preset, stage 1, N = 256, one torch thread
     python benchmarks/batch_costs.py --reps 21 --iterations 12
 
-Three rows, all on the cpu preset's trainer (stage 1, N = 256, one torch thread, the critic's thread on):
+Four rows, all on the cpu preset's trainer (stage 1, N = 256, one torch thread, the critic's thread on):
+
+* *the policy call*: the collector's policy (``SamplingPolicy``) on 256 envs' observations
+  against the TorchRL policy it stands for (``make_actor``'s ``ProbabilisticActor``), and the actor
+  network's own pass beside them. Thread CPU ms per env step, median of ``--reps`` × 10
+  interleaved calls;
 
 * *the batch's stack*: the collector's copy of a batch's 24 steps into its buffer at the end of a
   collection (``torch.stack(..., out=buffer)``), of the keys the trainer stores now
@@ -16,7 +21,7 @@ Three rows, all on the cpu preset's trainer (stage 1, N = 256, one torch thread,
   collector storing everything, iterating in turn (``--iterations`` each after one warm-up): the
   median wall clock of collection and of the update, and the median of the per-pair ratios.
 
-Both forms of the first two rows give the same numbers (checked before timing, or the script stops).
+Both forms of the first three rows give the same numbers (checked before timing, or the script stops).
 """
 
 from __future__ import annotations
@@ -27,10 +32,12 @@ import time
 
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from _common import interleaved_thread_ms, load_average, machine
 from semloco.rl import ppo
 from semloco.rl.config import preset
+from semloco.rl.networks import SamplingPolicy
 
 
 @torch.no_grad()
@@ -91,6 +98,23 @@ def main():
         ppo.PPOTrainer._make_collector = made
     try:
         every = next(theirs._iterator).clone()
+        sampler, actor = ours.collector.policy, ours.actor_net
+        if not isinstance(sampler, SamplingPolicy):
+            raise SystemExit(f"the trainer's collector runs {type(sampler).__name__}, not a SamplingPolicy")
+        obs = every[:, 0].select(*actor.in_keys).clone()
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            torch.manual_seed(1)
+            new_out = sampler(obs.clone(False))
+            torch.manual_seed(1)
+            old_out = ours.policy(obs.clone(False))
+            if not all(torch.equal(new_out[k], old_out[k]) for k in sampler.out_keys):
+                raise SystemExit("the sampling policy and the TorchRL policy do not give the same numbers")
+            inputs = [obs.get(k) for k in actor.in_keys]
+            policy_rows = interleaved_thread_ms({
+                "SamplingPolicy (now)": lambda: sampler(obs.clone(False)),
+                "the TorchRL policy, ProbabilisticActor (before)": lambda: ours.policy(obs.clone(False)),
+                "the actor network alone": lambda: actor.forward_with_features(*inputs),
+            }, a.reps * 10)
         steps = [every[:, t].clone() for t in range(every.shape[1])]
         stored_keys = list(ours.collector._final_rollout.keys(True, True))
         stored = [s.select(*stored_keys) for s in steps]
@@ -137,12 +161,14 @@ def main():
         ours.close()
         theirs.close()
 
-    for title, rows, unit in (("the collector's end-of-batch stack, per iteration", stack_rows, "thread CPU"),
+    for title, rows, unit in (("the policy call, per env step", policy_rows, "thread CPU"),
+                              ("the collector's end-of-batch stack, per iteration", stack_rows, "thread CPU"),
                               ("the normalisers' update, per iteration", norm_rows, "wall clock")):
-        print(f"\n{title} ({unit} ms, median of {a.reps})")
+        print(f"\n{title} ({unit} ms, median of {a.reps * (10 if rows is policy_rows else 1)})")
         names = list(rows)
         print(f"  {names[0]:<62} {rows[names[0]]:8.2f} ms   now ÷ before {rows[names[0]] / rows[names[1]]:.2f}")
-        print(f"  {names[1]:<62} {rows[names[1]]:8.2f} ms")
+        for name in names[1:]:
+            print(f"  {name:<62} {rows[name]:8.2f} ms")
     print(f"\nwhole iterations, stored keys (now) and every key (before) in turn, {a.iterations} each "
           f"(wall clock s, medians); load average {load_average()}")
     for j, part in enumerate(("collection", "update")):

@@ -178,3 +178,53 @@ def test_a_tensor_output_module_hands_other_outputs_to_tensordict():
     module = TensorOutputModule(lambda x: {"double": 2 * x}, in_keys=["x"], out_keys=["nested"])
     out = module(TensorDict({"x": torch.ones(3, 2)}, [3]))
     assert torch.equal(out["nested", "double"], torch.full((3, 2), 2.0))
+
+
+def _policy_inputs(n: int = 5):
+    from tensordict import TensorDict
+
+    from semloco.rl import observation as ob
+
+    return TensorDict({ob.OBS_COMMAND: torch.randn(n, 3), ob.OBS_BEHAVIOUR: torch.randn(n, 13),
+                       ob.OBS_PROPRIO: torch.randn(n, ob.PROPRIO_ENV_DIM),
+                       ob.OBS_MAPS: torch.randn(n, 2, *MAP_SHAPE)}, [n])
+
+
+@pytest.mark.parametrize("features", [False, True])
+def test_the_sampling_policy_gives_the_policys_numbers_to_the_bit(features):
+    """``SamplingPolicy``: the same sample, mean, std and log-probability as the TorchRL policy
+    from the same generator state, batched ([5] and [2, 3]), exploring or not, and only its keys."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from semloco.rl.networks import MAP_FEATURES, SamplingPolicy, make_actor
+
+    torch.manual_seed(0)
+    policy = make_actor(Actor(NET), init_log_std=-0.5)
+    sampler = SamplingPolicy(policy, write_features=features)
+    for td in (_policy_inputs(5), _policy_inputs(6).reshape(2, 3)):
+        for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+            with torch.no_grad(), set_exploration_type(mode):
+                torch.manual_seed(3)
+                expected = policy(td.clone())
+                torch.manual_seed(3)
+                out = sampler(td.clone())
+            for key in sampler.out_keys:
+                assert torch.equal(out[key], expected[key]), (mode, key)
+            assert set(out.keys()) == set(td.keys()) | set(sampler.out_keys)
+            assert (MAP_FEATURES in out.keys()) == features
+            if mode == ExplorationType.DETERMINISTIC:
+                assert torch.equal(out["action"], out["loc"])
+            else:
+                assert not torch.equal(out["action"], out["loc"])
+    assert set(sampler.parameters()) == set(policy.parameters())
+
+
+def test_the_sampling_policy_refuses_an_exploration_type_it_does_not_know():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from semloco.rl.networks import SamplingPolicy, make_actor
+
+    sampler = SamplingPolicy(make_actor(Actor(NET)))
+    with torch.no_grad(), set_exploration_type(ExplorationType.MEDIAN), pytest.raises(RuntimeError,
+                                                                                        match="exploration type"):
+        sampler(_policy_inputs())

@@ -25,6 +25,7 @@ from tensordict.nn import (AddStateIndependentNormalScale, TensorDictModule, Ten
 from torch import nn
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
 from semloco.geometry import MAP_SHAPE
@@ -369,6 +370,56 @@ def make_actor(actor: Actor, num_actions: int = 12, init_log_std: float = 0.0) -
         TensorDictSequential(core, scale), in_keys=["loc", "scale"], out_keys=["action"],
         distribution_class=IndependentNormal, return_log_prob=True,
     )
+
+
+class SamplingPolicy(TensorDictModuleBase):
+    """The policy of :func:`make_actor` as a collector runs it: the same numbers, written without
+    TorchRL's per-call wrapping.
+
+    Reads the actor's ``in_keys``; writes ``loc``, ``scale``, ``action`` (a sample, under
+    ``ExplorationType.RANDOM``, the mean under ``DETERMINISTIC``/``MEAN``/``MODE`` or none set) and its
+    log-probability, and :data:`MAP_FEATURES` when ``write_features``; not v̂ nor the mean before
+    the scale module (``loc_raw``), which a learner does not store. The modules and their parameters
+    are ``policy``'s own. The probabilistic wrapper of ``policy`` costs about 0.4 ms per call on
+    top of the actor network's 4.2–4.6 ms (256 envs, one thread).
+
+    Example:
+        >>> sampler = SamplingPolicy(make_actor(Actor()))
+        >>> # td: obs_command [N, 3], obs_behaviour [N, 13], obs_proprio [N, 54], obs_maps [N, 2, 30, 24]
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     out = sampler(td)
+        >>> out["action"].shape, out["action_log_prob"].shape
+        (torch.Size([N, 12]), torch.Size([N]))
+    """
+
+    def __init__(self, policy: ProbabilisticActor, write_features: bool = False):
+        super().__init__()
+        core, scale = policy.module[0].module
+        self.actor, self.scale = core.module, scale.module
+        self.log_prob_key = policy.module[-1].log_prob_key
+        self.in_keys = list(core.in_keys)
+        self.out_keys = ["loc", "scale", "action", self.log_prob_key] + ([MAP_FEATURES] if write_features else [])
+        self.write_features = write_features
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loc_raw, _, features = self.actor.forward_with_features(*(tensordict.get(k) for k in self.in_keys))
+        loc, scale = self.scale(loc_raw)
+        dist = IndependentNormal(loc, scale)
+        mode = exploration_type()
+        if mode == ExplorationType.RANDOM:
+            action = dist.rsample()
+        elif mode in (None, ExplorationType.DETERMINISTIC, ExplorationType.MEAN, ExplorationType.MODE):
+            action = loc  # None: the policy's default, deterministic
+        else:
+            raise RuntimeError(f"SamplingPolicy: exploration type {mode!r} is not RANDOM, DETERMINISTIC, MEAN or "
+                               f"MODE")
+        tensordict.set("loc", loc)
+        tensordict.set("scale", scale)
+        tensordict.set("action", action)
+        tensordict.set(self.log_prob_key, dist.log_prob(action))
+        if self.write_features:
+            tensordict.set(MAP_FEATURES, features)
+        return tensordict
 
 
 class CriticModule(TensorDictModuleBase):

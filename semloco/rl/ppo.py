@@ -30,7 +30,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.networks import (LIN_VEL_ESTIMATE, Actor, Critic, NetworkConfig,
+from semloco.rl.networks import (LIN_VEL_ESTIMATE, MAP_FEATURES, Actor, Critic, NetworkConfig, SamplingPolicy,
                                  make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
 from semloco.rl.transforms import REWARD_TERMS
@@ -427,8 +427,10 @@ class PPOTrainer:
             self.env = make_env(self.task)
             # return_same_td: the batch is the collector's own buffer (no copy of every map per
             # iteration); the next collection overwrites it, after this iteration is done with it.
-            return StoringCollector(self.env, self.policy, stored_keys=self.stored_keys(), return_same_td=True,
-                                    **common)
+            # the same numbers as self.policy, without TorchRL's per-call wrapping
+            features = MAP_FEATURES in getattr(self.value, "optional_keys", [])
+            sampler = SamplingPolicy(self.policy, write_features=features)
+            return StoringCollector(self.env, sampler, stored_keys=self.stored_keys(), return_same_td=True, **common)
         # One env batch per process; env state stays in the workers.
         # Asynchronous: the learner trains while the workers step, so it keeps a core of its own.
         tasks = worker_tasks(self.task, self.workers, reserve=1 if self.async_collection else 0)
