@@ -17,9 +17,13 @@ Four rows, all on the cpu preset's trainer (stage 1, N = 256, one torch thread, 
 * *the normalisers' update*: ``PPOTrainer._update_normalizers`` now (the critic's thread estimating
   half of v̂ and updating the critic's statistics beside this thread) against both updates in
   this thread. Wall-clock ms, as the two threads run at once; interleaved, ``--reps`` each;
-* *whole iterations*: two trainers of the same config, one storing its keys and one with TorchRL's
-  collector storing everything, iterating in turn (``--iterations`` each after one warm-up): the
-  median wall clock of collection and of the update, and the median of the per-pair ratios.
+* *whole iterations*: two trainers of the same config, one as it is and one as it was before
+  this pass (TorchRL's collector storing every key, running the ``ProbabilisticActor``; both
+  normalisers' updates in the learner's thread), iterating in turn (``--iterations`` each after
+  one warm-up), each from its own copy of the random state: the two give the same numbers, so
+  they do the same work (checked: the same parameters at the end, or the script stops). The median
+  wall clock of collection, of the update and of the whole iteration, and the median of the
+  per-pair ratios.
 
 Both forms of the first three rows give the same numbers (checked before timing, or the script stops).
 """
@@ -93,10 +97,13 @@ def main():
     made = ppo.PPOTrainer._make_collector
     ppo.PPOTrainer._make_collector = plain_collector
     try:
+        torch.manual_seed(0)  # the same initial weights
         theirs = ppo.PPOTrainer(task, cfg.ppo, cfg.networks)
     finally:
         ppo.PPOTrainer._make_collector = made
+    theirs._update_normalizers = lambda data: normalizers_in_one_thread(theirs, data)
     try:
+        first_batch = torch.get_rng_state()
         every = next(theirs._iterator).clone()
         sampler, actor = ours.collector.policy, ours.actor_net
         if not isinstance(sampler, SamplingPolicy):
@@ -151,12 +158,19 @@ def main():
         }, a.reps)
         load_normalizer_state(ours, start)
 
+        torch.set_rng_state(first_batch)
+        next(ours._iterator)  # the batch theirs gave as ``every``
         parts = {"ours": [], "theirs": []}
+        rng = {name: torch.get_rng_state() for name in parts}  # each its own stream of actions, from the same state
         for i in range(a.iterations + 1):
             for name, trainer in (("ours", ours), ("theirs", theirs)):
+                torch.set_rng_state(rng[name])
                 m = trainer.iteration()
+                rng[name] = torch.get_rng_state()
                 if i:
-                    parts[name].append((m["collect_s"], m["update_s"]))
+                    parts[name].append((m["collect_s"], m["update_s"], m["collect_s"] + m["update_s"]))
+        if not all(torch.equal(x, y) for x, y in zip(ours._params, theirs._params)):
+            raise SystemExit("the two trainers' parameters differ after the same iterations")
     finally:
         ours.close()
         theirs.close()
@@ -169,9 +183,9 @@ def main():
         print(f"  {names[0]:<62} {rows[names[0]]:8.2f} ms   now ÷ before {rows[names[0]] / rows[names[1]]:.2f}")
         for name in names[1:]:
             print(f"  {name:<62} {rows[name]:8.2f} ms")
-    print(f"\nwhole iterations, stored keys (now) and every key (before) in turn, {a.iterations} each "
+    print(f"\nwhole iterations, this pass's trainer (now) and the one before it in turn, {a.iterations} each "
           f"(wall clock s, medians); load average {load_average()}")
-    for j, part in enumerate(("collection", "update")):
+    for j, part in enumerate(("collection", "update", "iteration")):
         mine, other = [x[j] for x in parts["ours"]], [x[j] for x in parts["theirs"]]
         ratio = statistics.median(x / y for x, y in zip(mine, other))
         print(f"  {part:<11} now {statistics.median(mine):.3f}  before {statistics.median(other):.3f}  "

@@ -169,7 +169,7 @@ def print_training_parts(cfg, a) -> None:
     for i, t in enumerate(env.transform):
         time_method(t, "_step", seconds, f"transform {i}: {type(t).__name__}, step")
         time_method(t, "_reset", seconds, f"transform {i}: {type(t).__name__}, resets")
-    time_forward(trainer.policy, seconds, "policy")
+    time_forward(trainer.collector.policy, seconds, "policy")  # the module the collector runs
     rows = []
     steps = cfg.ppo.steps_per_env
     for i in range(a.batches + 1):

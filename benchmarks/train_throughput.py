@@ -218,7 +218,7 @@ class CollectTimer:
         time_method(env, "step_and_maybe_reset", self.seconds, "env", clock)
         time_method(env.base_env, "_step", self.seconds, "base", clock)
         time_method(env.base_env, "_reset", self.seconds, "base", clock)
-        time_forward(trainer.policy, self.seconds, "policy", clock)
+        time_forward(trainer.collector.policy, self.seconds, "policy", clock)  # the module the collector runs
 
     def pop(self) -> tuple[float, float, float]:
         """(env steps, base env within them, policy) seconds since the last call."""
