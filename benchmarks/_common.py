@@ -79,16 +79,17 @@ def interleaved(fn_a, fn_b, rounds: int, steps: int) -> tuple[float, float]:
     return ta[len(ta) // 2], tb[len(tb) // 2]
 
 
-def interleaved_thread_ms(rows: dict, reps: int) -> dict[str, float]:
+def interleaved_thread_ms(rows: dict, reps: int, clock=time.thread_time) -> dict[str, float]:
     """Median thread CPU ms per call of each function in ``rows`` (name → function), the calls
     interleaved round by round so that a drift in the machine's speed hits them alike. Thread CPU
-    time holds a call's whole work when torch runs on one thread (the cpu presets)."""
+    time holds a call's whole work when torch runs on one thread (the cpu presets); a call that
+    also works in other threads needs ``clock=time.perf_counter`` (wall clock)."""
     times = {name: [] for name in rows}
     for _ in range(reps):
         for name, fn in rows.items():
-            t = time.thread_time()
+            t = clock()
             fn()
-            times[name].append(time.thread_time() - t)
+            times[name].append(clock() - t)
     return {name: 1e3 * sorted(ts)[len(ts) // 2] for name, ts in times.items()}
 
 

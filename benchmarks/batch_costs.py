@@ -63,16 +63,6 @@ def load_normalizer_state(trainer, state) -> None:
         b.copy_(s)
 
 
-def interleaved_wall_ms(rows: dict, reps: int) -> dict[str, float]:
-    times = {name: [] for name in rows}
-    for _ in range(reps):
-        for name, fn in rows.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
-    return {name: 1e3 * statistics.median(ts) for name, ts in times.items()}
-
-
 def plain_collector(self):
     """TorchRL's collector as the trainer made it before (every key stored)."""
     self.env = ppo.make_env(self.task)
@@ -152,10 +142,10 @@ def main():
                 fn()
             return call
 
-        norm_rows = interleaved_wall_ms({
+        norm_rows = interleaved_thread_ms({
             "normalisers, v̂ halves and the critic's in its thread (now)": restored(lambda: ours._update_normalizers(data)),
             "normalisers, all in one thread (before)": restored(lambda: normalizers_in_one_thread(ours, data)),
-        }, a.reps)
+        }, a.reps, clock=time.perf_counter)  # wall clock: the update now works in two threads
         load_normalizer_state(ours, start)
 
         torch.set_rng_state(first_batch)
