@@ -49,7 +49,8 @@ def normalizers_in_one_thread(trainer: ppo.PPOTrainer, data) -> None:
     """Both normalisers' update in the calling thread (the code before this pass)."""
     a, c = trainer.actor_net, trainer.critic_net
     command, behaviour, proprio = data[ppo.ob.OBS_COMMAND], data[ppo.ob.OBS_BEHAVIOUR], data[ppo.ob.OBS_PROPRIO]
-    a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio))
+    footholds = data[ppo.ob.OBS_FOOTHOLDS] if ppo.ob.OBS_FOOTHOLDS in a.in_keys else None
+    a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
     c.normalizer.update(c.vector(command, behaviour, proprio, data[ppo.ob.CRITIC_STATE]))
 
 

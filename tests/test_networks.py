@@ -3,6 +3,7 @@ pass gives the same action and v̂ gradient as the two passes it replaced."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import pytest
@@ -193,7 +194,8 @@ def _policy_inputs(n: int = 5):
 @pytest.mark.parametrize("features", [False, True])
 def test_the_sampling_policy_gives_the_policys_numbers_to_the_bit(features):
     """``SamplingPolicy``: the same sample, mean, std and log-probability as the TorchRL policy
-    from the same generator state, batched ([5] and [2, 3]), exploring or not, and only its keys."""
+    from the same generator state, batched ([5] and [2, 3]), exploring, deterministic, mean, mode and
+    with no exploration type set, and only its keys."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from semloco.rl.networks import MAP_FEATURES, SamplingPolicy, make_actor
@@ -201,9 +203,10 @@ def test_the_sampling_policy_gives_the_policys_numbers_to_the_bit(features):
     torch.manual_seed(0)
     policy = make_actor(Actor(NET), init_log_std=-0.5)
     sampler = SamplingPolicy(policy, write_features=features)
+    modes = (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC, ExplorationType.MEAN, ExplorationType.MODE, None)
     for td in (_policy_inputs(5), _policy_inputs(6).reshape(2, 3)):
-        for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
-            with torch.no_grad(), set_exploration_type(mode):
+        for mode in modes:
+            with torch.no_grad(), (set_exploration_type(mode) if mode is not None else contextlib.nullcontext()):
                 torch.manual_seed(3)
                 expected = policy(td.clone())
                 torch.manual_seed(3)
@@ -212,10 +215,10 @@ def test_the_sampling_policy_gives_the_policys_numbers_to_the_bit(features):
                 assert torch.equal(out[key], expected[key]), (mode, key)
             assert set(out.keys()) == set(td.keys()) | set(sampler.out_keys)
             assert (MAP_FEATURES in out.keys()) == features
-            if mode == ExplorationType.DETERMINISTIC:
-                assert torch.equal(out["action"], out["loc"])
-            else:
+            if mode == ExplorationType.RANDOM:
                 assert not torch.equal(out["action"], out["loc"])
+            else:
+                assert torch.equal(out["action"], out["loc"])
     assert set(sampler.parameters()) == set(policy.parameters())
 
 

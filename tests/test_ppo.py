@@ -566,7 +566,7 @@ def test_worker_tasks_give_each_process_its_envs_and_seeds_the_sensor_noise_incl
     assert [p.sensor.seed for p in parts] == [5, 1005]  # else every process draws the same map noise
 
 
-@pytest.mark.parametrize("critic_maps", ["own", "actor"])
+@pytest.mark.parametrize("critic_maps", ["own", "actor", "shared"])
 def test_the_collector_stores_what_the_learner_reads_as_torchrl_collects_it(critic_maps, monkeypatch):
     """The in-process collector keeps the learner's keys, each equal to the bit to what TorchRL's
     own collector gathers in a trainer of the same config, and drops the rest: the next step's
@@ -596,7 +596,7 @@ def test_the_collector_stores_what_the_learner_reads_as_torchrl_collects_it(crit
         assert stored < set(ref.keys(True, True))
         for key in stored:
             assert torch.equal(data[key], ref[key]), key
-        reads_maps = critic_maps == "actor"
+        reads_maps = critic_maps != "own"
         assert (("next", ob.OBS_MAPS) in stored) == reads_maps
         assert ("map_features" in stored) == reads_maps
         for key in (("reward_terms", "primary"), "loc_raw", "lin_vel_estimate"):
@@ -610,7 +610,7 @@ def test_the_collector_stores_what_the_learner_reads_as_torchrl_collects_it(crit
         plain.close()
 
 
-def test_the_storing_collector_refuses_keys_a_step_lacks_and_compact_obs():
+def test_the_storing_collector_refuses_keys_a_step_lacks_compact_obs_and_no_buffers():
     from semloco.rl.ppo import StoringCollector
 
     trainer, _ = _tiny_trainer()
@@ -621,6 +621,10 @@ def test_the_storing_collector_refuses_keys_a_step_lacks_and_compact_obs():
                              auto_register_policy_transforms=False)
         with pytest.raises(ValueError, match="compact_obs"):
             StoringCollector(trainer.env, trainer.policy, stored_keys=["action"], compact_obs=True,
+                             frames_per_batch=trainer.frames_per_batch, total_frames=-1,
+                             auto_register_policy_transforms=False)
+        with pytest.raises(ValueError, match="use_buffers"):
+            StoringCollector(trainer.env, trainer.policy, stored_keys=["action"], use_buffers=False,
                              frames_per_batch=trainer.frames_per_batch, total_frames=-1,
                              auto_register_policy_transforms=False)
     finally:

@@ -380,8 +380,9 @@ class SamplingPolicy(TensorDictModuleBase):
     ``ExplorationType.RANDOM``, the mean under ``DETERMINISTIC``/``MEAN``/``MODE`` or none set) and its
     log-probability, and :data:`MAP_FEATURES` when ``write_features``; not v̂ nor the mean before
     the scale module (``loc_raw``), which a learner does not store. The modules and their parameters
-    are ``policy``'s own. The probabilistic wrapper of ``policy`` costs about 0.4 ms per call on
-    top of the actor network's 4.2–4.6 ms (256 envs, one thread).
+    are ``policy``'s own. Over 256 envs on one thread it took 7.65 ms per call against the
+    ``ProbabilisticActor``'s 8.36 ms, the actor network alone 6.64 ms
+    (``benchmarks/batch_costs.py``, ``docs/figures/issue13/sixteenth_pass/batch_costs_2.txt``).
 
     Example:
         >>> sampler = SamplingPolicy(make_actor(Actor()))

@@ -305,8 +305,10 @@ class StoringCollector(Collector):
     A collected step holds the root and the ``"next"`` copy of every observation, the policy's
     intermediate outputs and logging data; the learner reads a part of them. The collector stacks
     the steps it stores into one buffer at the end of a batch, a copy of every leaf; what it does
-    not store it does not copy (the next step's policy maps, the root copy of the reward terms...).
-    Built on the collector's own step-exclusion hook, the one behind its ``compact_obs`` option.
+    not store it does not copy (the next step's policy maps, the root copy of the reward terms...):
+    the buffer holds the stored keys alone, and the stack fills the buffer's keys. (TorchRL's own
+    ``compact_obs`` option, which drops every observation from ``"next"``, is refused: the critic
+    needs the true final observation of a time-out.)
     """
 
     def __init__(self, env, policy, *, stored_keys, **kwargs):
@@ -319,15 +321,17 @@ class StoringCollector(Collector):
         self.compact_obs, self._compact_next_keys = False, ()
 
     def _maybe_make_final_rollout(self, make_rollout: bool):
+        if not make_rollout:
+            raise ValueError("StoringCollector stores into the collector's buffer: it needs use_buffers")
         super()._maybe_make_final_rollout(make_rollout)
-        if make_rollout:
-            every = [_key_tuple(k) for k in self._final_rollout.keys(True, True)]
-            stored = [_key_tuple(k) for k in self.stored_keys]
-            missing = [s for s in stored if not any(k[:len(s)] == s for k in every)]
-            if missing:
-                raise KeyError(f"stored_keys not in a collected step: {sorted(map(str, missing))}")
-            self._compact_next_keys = tuple(k for k in every if not any(k[:len(s)] == s for s in stored))
-            self._final_rollout = self._final_rollout.exclude(*self._compact_next_keys)
+        every = [_key_tuple(k) for k in self._final_rollout.keys(True, True)]
+        stored = [_key_tuple(k) for k in self.stored_keys]
+        missing = [s for s in stored if not any(k[:len(s)] == s for k in every)]
+        if missing:
+            raise KeyError(f"stored_keys not in a collected step: {sorted(map(str, missing))}")
+        # The end-of-batch stack fills the buffer's keys only: a step's other keys are not copied.
+        self._final_rollout = self._final_rollout.exclude(
+            *(k for k in every if not any(k[:len(s)] == s for s in stored)))
 
 
 @torch.no_grad()  # in the critic's thread too (grad mode is per thread)
@@ -683,19 +687,19 @@ class PPOTrainer:
         command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
         critic_vector = c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
         footholds = data[ob.OBS_FOOTHOLDS] if ob.OBS_FOOTHOLDS in a.in_keys else None
-        if self._critic_beside and data.shape[0] > 1:
-            half = data.shape[0] // 2
-            pool = self._critic_pool()
-            rest = pool.submit(_estimate_without_grad, a, proprio[half:])
-            critic = pool.submit(c.normalizer.update, critic_vector)
-            v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
-        else:
-            critic, v_hat = None, a.estimate_velocity(proprio)
-        a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
-        if critic is None:
+        if not (self._critic_beside and data.shape[0] > 1):
+            a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
             c.normalizer.update(critic_vector)
-        else:
-            critic.result()
+            return
+        half = data.shape[0] // 2
+        pool = self._critic_pool()
+        rest = pool.submit(_estimate_without_grad, a, proprio[half:])
+        critic = pool.submit(c.normalizer.update, critic_vector)
+        try:
+            v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
+            a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
+        finally:
+            critic.result()  # no statistics may change after this returns or raises
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
