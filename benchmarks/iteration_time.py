@@ -2,6 +2,7 @@
 
     python benchmarks/iteration_time.py                    # cpu preset, stage 1, 12 iterations
     python benchmarks/iteration_time.py --iterations 20
+    python benchmarks/iteration_time.py --set ppo.critic_process=true
 
 Prints one line: the median wall-clock seconds of the whole iteration, of its collection and of
 its update, over the iterations after the first two (warm-up). Meant to be run in turn for two
@@ -20,7 +21,7 @@ import time
 
 import torch
 
-from semloco.rl.config import preset
+from semloco.rl.config import apply_overrides, preset
 from semloco.rl.ppo import PPOTrainer
 
 
@@ -28,10 +29,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--iterations", type=int, default=12)
+    p.add_argument("--set", dest="overrides", action="append", default=[], help="config overrides, as train's")
     a = p.parse_args()
     if a.iterations < 3:
         raise SystemExit("--iterations must be >= 3 (the first two are warm-up)")
-    cfg = preset(a.preset)
+    cfg = apply_overrides(preset(a.preset), a.overrides)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(0)

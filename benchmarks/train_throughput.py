@@ -498,19 +498,20 @@ def main():
     timer = CollectTimer(trainer, time.perf_counter) if trainer.env is not None else None
     collect, update, work, layers, iteration_rates, bare_blocks = [], [], [], [], [], []
     for i in range(a.iterations + 1):
-        cpu = time.process_time()
+        cpu = trainer_cpu_seconds(trainer)
         m = trainer.iteration()
         if i > 0:
             collect.append(m["collect_steps_per_s"])
             update.append(m["update_s"])
-            work.append(time.process_time() - cpu)
+            work.append(trainer_cpu_seconds(trainer) - cpu)
             iteration_rates.append(m["steps_per_s"])
             if timer is not None:
                 layers.append(measured_parts(m["collect_s"], *timer.pop(), m["update_s"]))
         elif timer is not None:
             timer.pop()  # the first iteration warms up
         bare_blocks.append(rate(bare_step, a.steps, n))  # brackets each iteration with the bare env
-    update_cpu = update_cpu_time(trainer, a.iterations)
+    process = trainer._critic_process is not None
+    update_cpu = float("nan") if process else update_cpu_time(trainer, a.iterations)
     trainer.close()
     r_bare_end = rate(bare_step, a.steps, n)  # the load may have moved: the bare env again, after
     bare.close()
@@ -527,11 +528,15 @@ def main():
     print(f"interleaved: training ÷ bare env per iteration, against the bare env timed just before and after it: "
           f"median {median(paired):.2f} (min {min(paired):.2f}, max {max(paired):.2f}, {len(paired)} iterations)")
     print(f"PPO update of {batch} steps ({cfg.ppo.schedule()}): "
-          f"{t_update:.2f} s wall clock, {update_cpu:.2f} CPU s (all threads); {torch.get_num_threads()} "
-          f"torch thread(s), critic beside actor: {trainer._critic_beside}; load average {load_average()}")
+          f"{t_update:.2f} s wall clock, "
+          + ("the critic's part in its process beside the collection (ppo.critic_process)" if process else
+             f"{update_cpu:.2f} CPU s (all threads)")
+          + f"; {torch.get_num_threads()} torch thread(s), critic beside actor: {trainer._critic_beside}; "
+          f"load average {load_average()}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     r_bound = batch / (median(work) / cores)
-    print(f"work bound: {median(work):.2f} CPU s per iteration (process, all threads; median) on {cores} "
+    print(f"work bound: {median(work):.2f} CPU s per iteration ({'both processes' if process else 'process'}, "
+          f"all threads; median) on {cores} "
           f"cores = {r_bound:.0f} steps/s, {r_bound / r_ref:.2f} × bare env, if every part overlapped "
           f"perfectly (an estimate of the most any schedule of this work could train)")
     inside = {k: median([row[k] for row in layers]) for k in layers[0]} if layers else {}
@@ -624,6 +629,17 @@ def plot_iteration(path: str, parts: dict[str, float], batch: int, r_bare: float
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=2, fontsize=8, frameon=False)
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+
+
+def trainer_cpu_seconds(trainer: PPOTrainer) -> float:
+    """CPU seconds so far of this process (all threads) and of the trainer's critic process, if any."""
+    total = time.process_time()
+    process = trainer._critic_process
+    if process is not None:
+        with open(f"/proc/{process._process.pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    return total
 
 
 def update_cpu_time(trainer: PPOTrainer, reps: int) -> float:

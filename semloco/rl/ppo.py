@@ -30,6 +30,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
+from semloco.rl.critic_process import CriticProcess, RecordingPolicy
 from semloco.rl.networks import (LIN_VEL_ESTIMATE, MAP_FEATURES, Actor, Critic, NetworkConfig, SamplingPolicy,
                                  make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
@@ -91,6 +92,15 @@ class PPOConfig:
     ``critic_beside_actor``). At 0.5 the cpu preset's update took a third less CPU time but about
     as long (the actor's thread bounds it), and stage 1 walked about 0.2 M env steps later
     (docs/throughput.md, "Thirteenth pass")."""
+    critic_process: bool = False
+    """Run the critic's update, its normaliser's and its values in a process of its own beside the
+    next collection (:mod:`semloco.rl.critic_process`), and the actor's minibatch steps in two
+    threads of half a minibatch each. Applies with the in-process synchronous collector, the networks
+    on a CPU with one torch thread and a critic with its own map encoder; elsewhere the critic trains
+    in the learner's process. The critic's gradient is then clipped by its own norm
+    (``max_grad_norm``) instead of the joint norm of both networks; the schedule is otherwise the
+    same. Needs a main module that can be imported (``if __name__ == "__main__":``), as
+    multiprocessing's spawn does."""
 
     @property
     def update_steps(self) -> int:
@@ -140,19 +150,24 @@ class Advantage:
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=None, average_gae=False)
 
     @torch.no_grad()
-    def __call__(self, data: TensorDictBase, executor: ThreadPoolExecutor | None = None) -> TensorDictBase:
-        """``executor``: runs the critic on half the envs' root states beside this thread's half."""
+    def __call__(self, data: TensorDictBase, executor: ThreadPoolExecutor | None = None,
+                 value: torch.Tensor | None = None) -> TensorDictBase:
+        """``executor``: runs the critic on half the envs' root states beside this thread's half;
+        ``value``: the root states' values ``[N, T, 1]`` when already computed (the critic process)."""
         optional = list(getattr(self.value_module, "optional_keys", [])) if self.collected_features else []
         in_keys = list(self.value_module.in_keys) + optional
         nxt = data.get("next")
-        roots = data.select(*in_keys, strict=False)
-        if executor is not None and roots.shape[0] > 1:
+        if value is not None:
+            if value.shape != (*data.shape, 1):
+                raise ValueError(f"value: shape {tuple(value.shape)}, expected {(*data.shape, 1)}")
+        elif executor is not None and data.shape[0] > 1:
+            roots = data.select(*in_keys, strict=False)
             half = roots.shape[0] // 2
             first = executor.submit(self._values, roots[:half])
             rest = self._values(roots[half:])
             value = torch.cat([first.result(), rest])
         else:
-            value = self._values(roots)
+            value = self._values(data.select(*in_keys, strict=False))
         own = nxt.get("done").reshape(value.shape[:-1]).clone()
         own[..., -1] = True
         next_value = torch.empty_like(value)
@@ -363,7 +378,7 @@ class PPOTrainer:
                  log_std: torch.Tensor | None = None, workers: int = 1, async_collection: bool = False):
         if workers < 1 or task.env.num_envs % workers:
             raise ValueError(f"workers: {workers} must be >= 1 and divide num_envs = {task.env.num_envs}")
-        self.task, self.ppo, self.device = task, ppo, torch.device(device)
+        self.task, self.ppo, self.networks, self.device = task, ppo, networks, torch.device(device)
         self.num_envs = task.env.num_envs
         self.workers, self.async_collection = workers, async_collection
         self.actor_net = (actor or Actor(networks)).to(self.device)
@@ -374,8 +389,14 @@ class PPOTrainer:
         self.value = make_critic(self.critic_net, self.actor_net).to(self.device)
         self.loss = self._make_loss()
         self.gae = make_advantage(self.value, ppo, collected_features=not async_collection)
-        self._params = _unique(list(self.policy.parameters()) + list(self.value.parameters()))
-        self._actor_loss, self._critic_thread = None, None
+        self._actor_loss, self._critic_thread, self._critic_process = None, None, None
+        # Where the idle core it takes exists (the in-process synchronous collector, one torch thread)
+        # and the critic can train apart from the actor (its own encoder); elsewhere the critic trains
+        # here, in a thread beside the actor's where critic_beside_actor allows.
+        self._in_process = bool(ppo.critic_process and self.critic_net.own_encoder and self.device.type == "cpu"
+                                and workers == 1 and not async_collection and torch.get_num_threads() == 1)
+        # the critic's optimiser lives in its process with ppo.critic_process
+        self._params = _unique(list(self.policy.parameters()) + ([] if self._in_process else list(self.value.parameters())))
         # Only where the second thread has a core to itself: a critic on the actor's map features
         # reads them from the actor's pass (and, "shared", trains the actor's CNN through them);
         # asynchronous collection keeps the other core busy during the update (there the thread made
@@ -383,20 +404,23 @@ class PPOTrainer:
         # several intra-op threads would share the cores.
         two_threads = bool(self.critic_net.own_encoder and self.device.type == "cpu" and not async_collection
                            and torch.get_num_threads() == 1)
-        self._critic_beside = two_threads and ppo.critic_beside_actor
+        self._critic_beside = two_threads and ppo.critic_beside_actor and not self._in_process
         if ppo.critic_fraction < 1 and not self.critic_net.own_encoder:
             raise ValueError(f"critic_fraction={ppo.critic_fraction} < 1 needs a critic with its own map encoder "
                              f"(networks.critic_map_features='own'): a critic on the actor's map features reads "
                              f"them from the actor's pass over every row, so fewer rows would save nothing")
-        if self._critic_beside or ppo.critic_fraction < 1:
+        if self._critic_beside or ppo.critic_fraction < 1 or self._in_process:
             self._actor_loss = self._make_loss(critic=False)
+        if self._in_process:  # one loss per thread (a loss keeps v̂ between calls); the advantage standardised beforehand
+            self._half_losses = [self._make_loss(critic=False, normalize_advantage=False) for _ in range(2)]
         self.optimizer = self._make_optimizer(self._params, ppo.learning_rate)
         self.learning_rate = ppo.learning_rate
         envs_per_batch = self.num_envs // workers if async_collection else self.num_envs
         self.frames_per_batch = envs_per_batch * ppo.steps_per_env
         self.env = None
         self._loss_keys = tuple(dict.fromkeys(
-            list(self.actor_net.in_keys) + list(self.value.in_keys) + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
+            list(self.actor_net.in_keys) + ([] if self._in_process else list(self.value.in_keys))
+            + [ob.LIN_VEL_TARGET, "action", "action_log_prob",
                                                           "sample_log_prob", "advantage", "value_target",
                                                           "state_value", "loc", "scale"]))
         self.collector = self._make_collector()
@@ -409,16 +433,19 @@ class PPOTrainer:
     clock = staticmethod(time.perf_counter)
     """Clock of the ``time/<part>`` metrics (benchmarks set ``time.process_time``)."""
 
-    def _make_loss(self, critic: bool = True) -> SemLocoPPOLoss:
+    def _make_loss(self, critic: bool = True, normalize_advantage: bool = True) -> SemLocoPPOLoss:
         """The PPO loss (``critic=False``: without the critic's term, which :meth:`_critic_step` adds)."""
+        return SemLocoPPOLoss(self.policy, self.value, **self._loss_kwargs(critic, normalize_advantage))
+
+    def _loss_kwargs(self, critic: bool = True, normalize_advantage: bool = True) -> dict:
         ppo = self.ppo
         # functional=False: the loss calls the modules with their own parameters instead of swapping
         # in a functional copy on every call.
-        return SemLocoPPOLoss(self.policy, self.value, clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
-                              # 0, not None: TorchRL reads None as 1 when a critic network is given
-                              critic_coeff=ppo.critic_coeff if critic else 0.0, loss_critic_type="l2",
-                              normalize_advantage=True,
-                              clip_value=ppo.clip_value, estimator_coeff=ppo.estimator_coeff, functional=False)
+        return dict(clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coeff,
+                    # 0, not None: TorchRL reads None as 1 when a critic network is given
+                    critic_coeff=ppo.critic_coeff if critic else 0.0, loss_critic_type="l2",
+                    normalize_advantage=normalize_advantage, clip_value=ppo.clip_value,
+                    estimator_coeff=ppo.estimator_coeff, functional=False)
 
     def _make_optimizer(self, params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr, fused=True)
@@ -434,6 +461,14 @@ class PPOTrainer:
             # the same numbers as self.policy, without TorchRL's per-call wrapping
             features = MAP_FEATURES in getattr(self.value, "optional_keys", [])
             sampler = SamplingPolicy(self.policy, write_features=features)
+            if self._in_process:
+                spec = self.env.observation_spec
+                shapes = {k: tuple(spec[k].shape[1:]) for k in self.value.in_keys}
+                self._critic_process = CriticProcess(
+                    self.critic_net, self.networks, shapes, num_envs=self.num_envs, steps=self.ppo.steps_per_env,
+                    loss_kwargs=self._loss_kwargs(), max_grad_norm=self.ppo.max_grad_norm,
+                    learning_rate=self.ppo.learning_rate)
+                sampler = RecordingPolicy(sampler, self._critic_process)
             return StoringCollector(self.env, sampler, stored_keys=self.stored_keys(), return_same_td=True, **common)
         # One env batch per process; env state stays in the workers.
         # Asynchronous: the learner trains while the workers step, so it keeps a core of its own.
@@ -452,12 +487,13 @@ class PPOTrainer:
     def stored_keys(self) -> list:
         """The keys of a collected step that the learner reads: the loss's and the critic's inputs at
         the root, the critic's inputs, reward, flags and logged data at ``"next"`` (a key naming a
-        sub-tensordict keeps all of it). The in-process collector stores these alone."""
+        sub-tensordict keeps all of it; with ``ppo.critic_process`` the critic's root inputs go to
+        its process instead). The in-process collector stores these alone."""
         value_keys = list(self.value.in_keys)
         root = [k for k in self._loss_keys if k not in ("advantage", "value_target", "state_value", "sample_log_prob")]
         root += list(getattr(self.value, "optional_keys", []))  # the map features, for a critic that reads them
         flags = ["reward", "done", "terminated", "truncated"]
-        return list(dict.fromkeys(root + value_keys + [("collector", "traj_ids")]
+        return list(dict.fromkeys(root + ([] if self._in_process else value_keys) + [("collector", "traj_ids")]
                                   + [("next", k) for k in flags + value_keys + list(self._METRIC_KEYS)]))
 
     # ------------------------------------------------------------------ helpers
@@ -484,7 +520,10 @@ class PPOTrainer:
         spent in each part of this iteration)."""
         watch = Stopwatch(self.clock)
         t0 = time.perf_counter()
+        process = self._critic_process
         with watch("collect"):
+            if process is not None:
+                process.begin_batch()
             data = next(self._iterator)  # [N, T], or [W, N/W, T] from several workers
             if data.batch_dims == 3:
                 data = data.reshape(-1, data.shape[-1])
@@ -499,13 +538,21 @@ class PPOTrainer:
                 self.episodes.update(*ends)
             metrics = self._batch_metrics(data)
         t1 = time.perf_counter()
+        value = None
+        if process is not None:
+            with watch("critic_wait"):  # the critic process's values of this batch (after its update of the last)
+                value = process.values()
         with watch("gae"), torch.no_grad():
             data = data.copy().to(self.device)  # new keys go into this copy, not into the collector's buffer
             data["next", "reward"] = data["next", "reward"] * self.ppo.reward_scale
-            self._advantage(data)
+            self._advantage(data, value)
         update = self._update(data.reshape(-1), watch)
         with watch("normalizers"):
             self._update_normalizers(data)
+        if process is not None:
+            with watch("critic_handover"):
+                process.train(data["value_target"], *self._minibatch_log)
+                self._minibatch_log = None
         if self.env is None:
             with watch("weight_sync"):
                 self.collector.update_policy_weights_()
@@ -540,6 +587,7 @@ class PPOTrainer:
 
     _LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "estimator_mse", "kl_approx", "clip_fraction",
                "entropy")
+    _LOGGED_ACTOR = tuple(k for k in _LOGGED if k != "loss_critic")
 
     def _update(self, flat: TensorDictBase, watch: Stopwatch | None = None) -> dict[str, float]:
         """``epochs`` passes of ``minibatches`` clipped-PPO steps over the flat batch, in a fresh
@@ -557,6 +605,7 @@ class PPOTrainer:
                 extra = self._reweight_to_proximal(flat, mb)
         stats = []
         steps = ppo.update_steps
+        rows, rates = [], []  # for the critic process: each step's minibatch rows and learning rate
         for epoch in range(ppo.epochs):
             # drawn for every epoch, run or not: the generator moves as in the full schedule
             perm = torch.randperm(size, generator=self.generator).to(self.device)
@@ -565,7 +614,13 @@ class PPOTrainer:
                     # index_select copies whole rows: 2× faster than advanced indexing on the maps
                     idx = perm[k * mb:(k + 1) * mb]
                     batch = flat.apply(lambda x, i=idx: x.index_select(0, i), batch_size=[mb])
-                if self._actor_loss is not None:
+                if self._in_process:
+                    self.optimizer.zero_grad(set_to_none=True)
+                    rows.append(idx)
+                    rates.append(self.learning_rate)
+                    with watch("loss"):  # forward and backward, each thread on half the minibatch
+                        losses = self._split_actor_step(batch)
+                elif self._actor_loss is not None:
                     self.optimizer.zero_grad(set_to_none=True)
                     # a shallow copy (or the first rows, a view): the critic writes state_value into it
                     critic_batch = batch.clone(False) if critic_rows == mb else batch[:critic_rows]
@@ -607,9 +662,15 @@ class PPOTrainer:
                 if self.env is None and self.async_collection and ppo.weights_every_minibatch:
                     with watch("weight_sync"):
                         self.collector.update_policy_weights_()
-                stats.append(torch.stack([losses[key].detach().reshape(()) for key in self._LOGGED] + [grad_norm]))
+                logged = self._LOGGED_ACTOR if self._in_process else self._LOGGED
+                stats.append(torch.stack([losses[key].detach().reshape(()) for key in logged] + [grad_norm]))
         mean = torch.stack(stats).mean(0).tolist()
-        out = dict(zip(self._LOGGED + ("grad_norm",), mean))
+        out = dict(zip((self._LOGGED_ACTOR if self._in_process else self._LOGGED) + ("grad_norm",), mean))
+        if self._in_process:
+            self._minibatch_log = (rows, rates, critic_rows)
+            last = self._critic_process.last_stats  # the critic's update of the previous batch
+            out["loss_critic"] = last.loss_critic if last is not None else float("nan")
+            out["critic_grad_norm"] = last.grad_norm if last is not None else float("nan")
         out["approx_kl"] = out.pop("kl_approx")
         out.update(extra)
         with torch.no_grad():
@@ -618,11 +679,38 @@ class PPOTrainer:
             out["action_std"] = float(torch.exp(self.log_std_param).mean())
         return out
 
-    def _advantage(self, data: TensorDictBase) -> TensorDictBase:
-        """GAE of a collected batch (the critic's pass split over two threads with ``critic_beside_actor``)."""
-        if not self._critic_beside:
-            return self.gae(data)
+    def _advantage(self, data: TensorDictBase, value: torch.Tensor | None = None) -> TensorDictBase:
+        """GAE of a collected batch (the critic's pass split over two threads with ``critic_beside_actor``;
+        ``value``: the root states' values, when the critic process computed them)."""
+        if value is not None or not self._critic_beside:
+            return self.gae(data, value=value)
         return self.gae(data, self._critic_pool())
+
+    def _split_actor_step(self, batch: TensorDictBase) -> TensorDictBase:
+        """The actor's loss and backward pass on ``batch`` in two threads, half the rows each: the
+        advantage standardised over the whole minibatch first (as the loss does), each half's loss
+        weighted by its share of the rows, so the gradients add up to the whole minibatch's (to
+        rounding). Returns the losses and statistics as row-weighted means of the halves'."""
+        adv = self._actor_loss._maybe_normalize_advantage(batch.get("advantage"), batch, update_norm=False)
+        batch.set("advantage", adv)
+        size = batch.shape[0]
+        half = size // 2
+        parts = (batch[:half], batch[half:])
+        shares = (half / size, (size - half) / size)
+        first = self._critic_pool().submit(self._half_actor_step, 0, parts[0], shares[0])
+        try:
+            second = self._half_actor_step(1, parts[1], shares[1])
+        except BaseException:
+            first.exception()  # wait: no gradient may land after the raise
+            raise
+        other = first.result()
+        return TensorDict({k: other[k] * shares[0] + second[k] * shares[1] for k in self._LOGGED_ACTOR}, batch_size=[])
+
+    def _half_actor_step(self, which: int, batch: TensorDictBase, share: float) -> TensorDictBase:
+        losses = self._half_losses[which](batch)
+        total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
+        (total * share).backward()
+        return losses.select(*self._LOGGED_ACTOR).detach()
 
     def _critic_pool(self) -> ThreadPoolExecutor:
         if self._critic_thread is None:
@@ -685,8 +773,17 @@ class PPOTrainer:
         thread's half (the same numbers as one pass), then updates the critic's normaliser."""
         a, c = self.actor_net, self.critic_net
         command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
-        critic_vector = c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
         footholds = data[ob.OBS_FOOTHOLDS] if ob.OBS_FOOTHOLDS in a.in_keys else None
+        if self._in_process:  # the critic's normaliser is updated in its process
+            if data.shape[0] > 1:
+                half = data.shape[0] // 2
+                rest = self._critic_pool().submit(_estimate_without_grad, a, proprio[half:])
+                v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
+            else:
+                v_hat = a.estimate_velocity(proprio)
+            a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
+            return
+        critic_vector = c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
         if not (self._critic_beside and data.shape[0] > 1):
             a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
             c.normalizer.update(critic_vector)
@@ -711,11 +808,14 @@ class PPOTrainer:
         continue)."""
         env_part = {} if self.env is None else {"env": env_state_dict(self.env),
                                                 "carrier": self.collector._carrier.clone().to_dict()}
+        optimizer = self.optimizer.state_dict()
+        if self._critic_process is not None:  # first: the process finishes the update handed to it
+            optimizer = _merge_optimizer_states(optimizer, self._critic_process.optimizer_state())
         return {**env_part,
             "actor": self.actor_net.state_dict(),
             "critic": self.critic_net.state_dict(),
             "policy": self.policy.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": optimizer,
             "learning_rate": self.learning_rate,
             "iterations": self.iterations,
             "env_steps": self.env_steps,
@@ -725,10 +825,20 @@ class PPOTrainer:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict` (of a trainer with or without ``ppo.critic_process``: the
+        optimiser's state is saved as one Adam over the actor's and then the critic's parameters)."""
+        process = self._critic_process
+        if process is not None:
+            process.optimizer_state()  # no update handed over earlier may land after this load
         self.actor_net.load_state_dict(state["actor"])
         self.critic_net.load_state_dict(state["critic"])
         self.policy.load_state_dict(state["policy"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        if process is not None:
+            actor_state, critic_state = _split_optimizer_state(state["optimizer"], len(self._params))
+            self.optimizer.load_state_dict(actor_state)
+            process.load_optimizer_state(critic_state)
+        else:
+            self.optimizer.load_state_dict(state["optimizer"])
         self.learning_rate = state["learning_rate"]
         self.iterations, self.env_steps = state["iterations"], state["env_steps"]
         self.generator.set_state(state["generator"])
@@ -745,9 +855,36 @@ class PPOTrainer:
         if self._critic_thread is not None:
             self._critic_thread.shutdown()
             self._critic_thread = None
+        if self._critic_process is not None:
+            self._critic_process.close()
+            self._critic_process = None
         # A multi-process collector's shutdown raises this process's torch threads (to the cores'
         # count): several times slower updates when other jobs share the cores.
         torch.set_num_threads(threads)
+
+
+def _merge_optimizer_states(actor: dict, critic: dict) -> dict:
+    """One Adam state over the actor's parameters and then the critic's, from the two optimisers'
+    (``ppo.critic_process``): the layout of the single optimiser a trainer without it saves."""
+    first = len(actor["param_groups"][0]["params"])
+    count = first + len(critic["param_groups"][0]["params"])
+    state = dict(actor["state"])
+    state.update({first + i: v for i, v in critic["state"].items()})
+    return {"state": state, "param_groups": [{**actor["param_groups"][0], "params": list(range(count))}]}
+
+
+def _split_optimizer_state(merged: dict, first: int) -> tuple[dict, dict]:
+    """:func:`_merge_optimizer_states` undone: the first ``first`` parameters' state, then the rest's."""
+    (group,) = merged["param_groups"]
+    count = len(group["params"])
+    if not 0 < first < count:
+        raise ValueError(f"optimiser state of {count} parameters cannot hold {first} actor parameters and a critic's")
+    state = merged["state"]
+    actor = {"state": {i: state[i] for i in range(first) if i in state},
+             "param_groups": [{**group, "params": list(range(first))}]}
+    critic = {"state": {i - first: state[i] for i in range(first, count) if i in state},
+              "param_groups": [{**group, "params": list(range(count - first))}]}
+    return actor, critic
 
 
 def worker_tasks(task: TaskConfig, workers: int, reserve: int = 0) -> list[TaskConfig]:
