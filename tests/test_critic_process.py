@@ -72,8 +72,9 @@ def test_the_critic_process_trains_as_the_learners_threads_do_when_no_gradient_i
 def test_the_processs_update_is_torchrls_value_loss_clipped_by_the_critics_norm_and_adams_step():
     """The process's step on a minibatch: TorchRL's clipped value loss over the rows the learner
     drew (its ``n·T + t`` order mapped to the process's ``[T, N]`` buffer), summed over passes of
-    at most ``MICRO_ROWS`` rows, the gradient clipped by the critic's own norm, then Adam at the
-    step's learning rate; then the normaliser over the batch. Against the same by hand on one pass."""
+    at most ``MICRO_ROWS`` rows, the gradient clipped by the joint norm with the actor's, then Adam
+    at the step's learning rate; then the normaliser over the batch. Against the same by hand on
+    one pass, the critic's and a stand-in actor's parameters under one clip."""
     import copy
 
     from tensordict import TensorDict
@@ -97,7 +98,9 @@ def test_the_processs_update_is_torchrls_value_loss_clipped_by_the_critics_norm_
     worker = _Worker(critic, networks, inputs, values, targets, kwargs, max_grad_norm=1e-2, learning_rate=1e-3)
     rows = torch.randperm(N * T, generator=g)[:420]
     assert rows.shape[0] > MICRO_ROWS  # two passes
-    loss, norm = worker.train(0, [rows], [3e-3], critic_rows=400)
+    stand_in = torch.nn.Parameter(torch.zeros(3))  # an actor's gradient of norm 0.05
+    stand_in.grad = torch.tensor([0.03, 0.04, 0.0])
+    loss, norms = worker.train(0, [rows], [3e-3], [0.05], critic_rows=400)
 
     by_env = lambda x: x.transpose(0, 1).reshape(N * T, *x.shape[2:])  # noqa: E731  the learner's n·T + t rows
     batch = TensorDict({k: by_env(inputs[0][k]) for k in CRITIC_IN_KEYS}, [N * T])[rows[:400]]
@@ -106,11 +109,12 @@ def test_the_processs_update_is_torchrls_value_loss_clipped_by_the_critics_norm_
     optimizer = torch.optim.Adam(reference.parameters(), lr=3e-3)
     value_loss = ref_loss.loss_critic(batch)[0].mean()
     value_loss.backward()
-    ref_norm = torch.nn.utils.clip_grad_norm_(list(reference.parameters()), 1e-2)
-    assert ref_norm > 1e-2  # the clip binds
+    critic_norm = torch.nn.utils.get_total_norm([p.grad for p in reference.parameters()])
+    ref_norm = torch.nn.utils.clip_grad_norm_(list(reference.parameters()) + [stand_in], 1e-2)
+    assert ref_norm > 1e-2 and critic_norm < ref_norm  # the clip binds, by the joint norm
     optimizer.step()
     assert loss == pytest.approx(float(value_loss.detach()), rel=1e-5)
-    assert norm == pytest.approx(float(ref_norm), rel=1e-4)
+    assert norms == pytest.approx([float(critic_norm)], rel=1e-4)
     for (name, ours), theirs in zip(critic.named_parameters(), reference.parameters()):
         assert torch.allclose(ours, theirs, rtol=1e-4, atol=1e-6), name
     expected = torch.cat([inputs[0][k].transpose(0, 1).reshape(N * T, -1) for k in VECTOR_KEYS], -1)
@@ -276,3 +280,27 @@ def test_an_interrupted_batch_stops_the_trainer_clearly_and_closes_at_once(one_t
         start = time.monotonic()
         trainer.close()
     assert time.monotonic() - start < 8 and not process._process.is_alive()
+
+
+def test_the_actors_clip_joins_its_norm_with_the_critics_of_the_same_step_one_update_earlier(one_torch_thread):
+    from semloco.rl.critic_process import CriticTrainStats
+
+    trainer = _trainer(True, "ppo.max_grad_norm=1.0")
+    try:
+        for p in trainer._params:
+            p.grad = torch.full_like(p, 0.5)
+        a = float(torch.nn.utils.get_total_norm([p.grad for p in trainer._params]))
+        before = [p.grad.clone() for p in trainer._params]
+        trainer._critic_process.last_stats = CriticTrainStats(float("nan"), (3.0, 40.0))
+        norms: list[float] = []
+        joint = trainer._clip_actor_jointly(1, norms)
+        assert norms == pytest.approx([a]) and float(joint) == pytest.approx(math.hypot(a, 40.0), rel=1e-6)
+        scale = 1.0 / (math.hypot(a, 40.0) + 1e-6)
+        for p, g in zip(trainer._params, before):
+            assert torch.allclose(p.grad, g * scale, rtol=1e-5)
+        trainer._critic_process.last_stats = None  # the first update: the actor's own norm alone
+        for p in trainer._params:
+            p.grad = torch.full_like(p, 0.5)
+        assert float(trainer._clip_actor_jointly(0, [])) == pytest.approx(a, rel=1e-6)
+    finally:
+        trainer.close()

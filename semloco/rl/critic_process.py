@@ -17,8 +17,10 @@ batch k+1 is collected, and the critic's values of batch k+1's states as each st
   step used; then the critic normaliser's update over batch k; then the values of batch k+1.
 
 So the critic sees the same minibatches, learning rates and normaliser statistics in the same order
-as in the learner's thread; what differs is the gradient clip, by the critic's own norm instead of
-the joint norm of actor and critic (the actor's steps cannot wait for the critic's). The process
+as in the learner's thread. What differs is the joint gradient clip: the critic's step clips by the
+joint norm exactly (the actor's norm at each step comes with the batch), but the actor's steps
+cannot wait for the critic's, so the actor clips by its own norm joined with the critic's norm of
+the same step one update earlier. The process
 runs at the lowest priority (``nice`` 19), so it takes the idle core and yields to MuJoCo's threads.
 The critic's parameters and normaliser live in shared memory: the learner's critic module is the
 same tensors, up to date whenever the process waits for work (after :meth:`values` and
@@ -48,10 +50,12 @@ VECTOR_KEYS = (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.CRITIC_STATE
 
 @dataclass(frozen=True)
 class CriticTrainStats:
-    """What the process reports of one batch's critic update (means over its minibatch steps)."""
+    """What the process reports of one batch's critic update."""
 
     loss_critic: float
-    grad_norm: float
+    """The value loss (× ``critic_coeff``), mean over the minibatch steps."""
+    grad_norms: tuple[float, ...]
+    """The critic's gradient norm at each minibatch step, before the clip."""
 
 
 class CriticProcess:
@@ -124,14 +128,17 @@ class CriticProcess:
         return self._values[self._slot].transpose(0, 1).clone()
 
     def train(self, value_target: torch.Tensor, rows: list[torch.Tensor], learning_rates: list[float],
-              critic_rows: int) -> None:
+              actor_norms: list[float], critic_rows: int) -> None:
         """Hand over this batch's critic update and return at once: ``value_target [N, T, 1]``, the
         rows of each minibatch step in the flat ``[N·T]`` order of the learner's batch (the critic
-        reads the first ``critic_rows`` of each) and the learning rate of each step."""
-        if len(rows) != len(learning_rates):
-            raise ValueError(f"CriticProcess.train: {len(rows)} minibatches but {len(learning_rates)} learning rates")
+        reads the first ``critic_rows`` of each), the learning rate of each step and the actor's
+        gradient norm at each (the critic's clip takes the joint norm of both)."""
+        if not len(rows) == len(learning_rates) == len(actor_norms):
+            raise ValueError(f"CriticProcess.train: {len(rows)} minibatches, {len(learning_rates)} learning rates, "
+                             f"{len(actor_norms)} actor norms")
         self._targets[self._slot].copy_(value_target.transpose(0, 1))
-        self._send("train", self._slot, [r.clone() for r in rows], list(learning_rates), int(critic_rows))
+        self._send("train", self._slot, [r.clone() for r in rows], list(learning_rates), list(actor_norms),
+                   int(critic_rows))
         self._slot ^= 1
 
     # ---------------------------------------------------------------- checkpoints
@@ -172,7 +179,7 @@ class CriticProcess:
             if reply[0] == "error":
                 raise RuntimeError(f"the critic process failed:\n{reply[1]}")
             if reply[0] == "trained":
-                self.last_stats = CriticTrainStats(*reply[1:])
+                self.last_stats = CriticTrainStats(reply[1], tuple(reply[2]))
                 if kind == "trained":
                     return reply
                 continue
@@ -247,13 +254,14 @@ class _Worker:
             out[t].copy_(self.value(td[t].select(*self.value.in_keys)).get("state_value"))
         return True
 
-    def train(self, slot: int, rows: list[torch.Tensor], learning_rates: list[float], critic_rows: int):
+    def train(self, slot: int, rows: list[torch.Tensor], learning_rates: list[float], actor_norms: list[float],
+              critic_rows: int):
         td = self.inputs[slot]
         T, N = td.shape
         flat = td.reshape(-1)
         old, target = self.values[slot].reshape(-1, 1), self.targets[slot].reshape(-1, 1)
         losses, norms = [], []
-        for idx, lr in zip(rows, learning_rates):
+        for idx, lr, actor_norm in zip(rows, learning_rates, actor_norms):
             idx = idx[:critic_rows]
             r = (idx % T) * N + idx // T  # the learner's row n·T + t is this buffer's t·N + n
             for group in self.optimizer.param_groups:
@@ -269,13 +277,19 @@ class _Worker:
                 value_loss = value_loss.mean() * (part.shape[0] / r.shape[0])
                 value_loss.backward()
                 loss = loss + value_loss.detach()
-            norms.append(torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm, foreach=True))
+            # the clip of the joint norm, as one optimiser over both networks clips: the actor's part
+            # of the sum of squares came with the step
+            grads = [p.grad for p in self.params if p.grad is not None]
+            norm = torch.nn.utils.get_total_norm(grads, foreach=True)
+            joint = torch.sqrt(norm.square() + actor_norm ** 2)
+            torch.nn.utils.clip_grads_with_norm_(self.params, self.max_grad_norm, joint, foreach=True)
+            norms.append(float(norm))
             self.optimizer.step()
             losses.append(loss.detach())
         # the normaliser's statistics over the batch in the learner's [N, T] order, as the learner's thread does
         with torch.no_grad():
             self.critic.normalizer.update(self.critic.vector(*(td.get(k).transpose(0, 1) for k in VECTOR_KEYS)))
-        return float(torch.stack(losses).mean()), float(torch.stack(norms).mean())
+        return float(torch.stack(losses).mean()), norms
 
 
 class RecordingPolicy(TensorDictModuleBase):

@@ -30,7 +30,7 @@ from torchrl.objectives.value import GAE
 
 from semloco import keys
 from semloco.rl import observation as ob
-from semloco.rl.critic_process import CriticProcess, RecordingPolicy
+from semloco.rl.critic_process import CriticProcess, CriticTrainStats, RecordingPolicy
 from semloco.rl.networks import (LIN_VEL_ESTIMATE, MAP_FEATURES, Actor, Critic, NetworkConfig, SamplingPolicy,
                                  make_actor, make_critic)
 from semloco.rl.task import TaskConfig, make_env
@@ -97,10 +97,11 @@ class PPOConfig:
     next collection (:mod:`semloco.rl.critic_process`), and the actor's minibatch steps in two
     threads of half a minibatch each. Applies with the in-process synchronous collector, the networks
     on a CPU with one torch thread and a critic with its own map encoder; elsewhere the critic trains
-    in the learner's process. The critic's gradient is then clipped by its own norm
-    (``max_grad_norm``) instead of the joint norm of both networks; the schedule is otherwise the
-    same. Needs a main module that can be imported (``if __name__ == "__main__":``), as
-    multiprocessing's spawn does."""
+    in the learner's process. The schedule is the same; the joint gradient clip is not quite: the
+    critic's step clips by the joint norm of both networks' gradients (the actor's norm comes with
+    the step), the actor's by its own norm and the critic's norm of the same step one update
+    earlier (:meth:`PPOTrainer._clip_actor_jointly`). Needs a main module that can be imported
+    (``if __name__ == "__main__":``), as multiprocessing's spawn does."""
 
     @property
     def update_steps(self) -> int:
@@ -605,7 +606,7 @@ class PPOTrainer:
                 extra = self._reweight_to_proximal(flat, mb)
         stats = []
         steps = ppo.update_steps
-        rows, rates = [], []  # for the critic process: each step's minibatch rows and learning rate
+        rows, rates, norms = [], [], []  # for the critic process: each step's rows, learning rate, actor norm
         for epoch in range(ppo.epochs):
             # drawn for every epoch, run or not: the generator moves as in the full schedule
             perm = torch.randperm(size, generator=self.generator).to(self.device)
@@ -656,7 +657,10 @@ class PPOTrainer:
                 # Sample estimate of KL(old ‖ current) on this minibatch, before its step.
                 kl = float(losses["kl_approx"])
                 with watch("optimizer"):
-                    grad_norm = torch.nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm, foreach=True)
+                    if self._in_process:
+                        grad_norm = self._clip_actor_jointly(len(norms), norms)
+                    else:
+                        grad_norm = torch.nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm, foreach=True)
                     self.optimizer.step()
                     self._adapt_lr(kl)
                 if self.env is None and self.async_collection and ppo.weights_every_minibatch:
@@ -667,10 +671,10 @@ class PPOTrainer:
         mean = torch.stack(stats).mean(0).tolist()
         out = dict(zip((self._LOGGED_ACTOR if self._in_process else self._LOGGED) + ("grad_norm",), mean))
         if self._in_process:
-            self._minibatch_log = (rows, rates, critic_rows)
+            self._minibatch_log = (rows, rates, norms, critic_rows)
             last = self._critic_process.last_stats  # the critic's update of the previous batch
             out["loss_critic"] = last.loss_critic if last is not None else float("nan")
-            out["critic_grad_norm"] = last.grad_norm if last is not None else float("nan")
+            out["critic_grad_norm"] = sum(last.grad_norms) / len(last.grad_norms) if last else float("nan")
         out["approx_kl"] = out.pop("kl_approx")
         out.update(extra)
         with torch.no_grad():
@@ -711,6 +715,20 @@ class PPOTrainer:
         total = losses["loss_objective"] + losses["loss_entropy"] + losses["loss_estimator"]
         (total * share).backward()
         return losses.select(*self._LOGGED_ACTOR).detach()
+
+    def _clip_actor_jointly(self, step: int, actor_norms: list[float]) -> torch.Tensor:
+        """Clip the actor's gradient at minibatch step ``step`` as the joint clip of both networks
+        would, with the critic's gradient norm of the same step one update earlier (the critic's
+        step of this update runs later, in its process, and clips by the exact joint norm with the
+        actor's norm appended here to ``actor_norms``). Returns the joint norm used."""
+        grads = [p.grad for p in self._params if p.grad is not None]
+        norm = torch.nn.utils.get_total_norm(grads, foreach=True)
+        actor_norms.append(float(norm))
+        last = self._critic_process.last_stats
+        critic = last.grad_norms[step] if last is not None and step < len(last.grad_norms) else 0.0
+        joint = torch.sqrt(norm.square() + critic ** 2)
+        torch.nn.utils.clip_grads_with_norm_(self._params, self.ppo.max_grad_norm, joint, foreach=True)
+        return joint
 
     def _critic_pool(self) -> ThreadPoolExecutor:
         if self._critic_thread is None:
@@ -808,10 +826,12 @@ class PPOTrainer:
         continue)."""
         env_part = {} if self.env is None else {"env": env_state_dict(self.env),
                                                 "carrier": self.collector._carrier.clone().to_dict()}
-        optimizer = self.optimizer.state_dict()
+        optimizer, process_part = self.optimizer.state_dict(), {}
         if self._critic_process is not None:  # first: the process finishes the update handed to it
             optimizer = _merge_optimizer_states(optimizer, self._critic_process.optimizer_state())
-        return {**env_part,
+            last = self._critic_process.last_stats  # the actor's next clip reads them
+            process_part = {"critic_grad_norms": list(last.grad_norms) if last is not None else []}
+        return {**env_part, **process_part,
             "actor": self.actor_net.state_dict(),
             "critic": self.critic_net.state_dict(),
             "policy": self.policy.state_dict(),
@@ -837,6 +857,8 @@ class PPOTrainer:
             actor_state, critic_state = _split_optimizer_state(state["optimizer"], len(self._params))
             self.optimizer.load_state_dict(actor_state)
             process.load_optimizer_state(critic_state)
+            norms = state.get("critic_grad_norms") or []  # none in a checkpoint of the critic in this process
+            process.last_stats = CriticTrainStats(float("nan"), tuple(norms)) if norms else None
         else:
             self.optimizer.load_state_dict(state["optimizer"])
         self.learning_rate = state["learning_rate"]
