@@ -10,8 +10,8 @@ batch k+1 is collected, and the critic's values of batch k+1's states as each st
 * iteration k: each collected step's critic inputs are copied into shared memory
   (:meth:`CriticProcess.record`), the process evaluates them (after finishing the update of batch
   k−1 and its normaliser); GAE takes those values (:meth:`CriticProcess.values`), the actor's update
-  runs in the learner's two threads, then the process gets batch k's value targets, minibatch rows
-  and learning rates (:meth:`CriticProcess.train`).
+  runs in the learner's two threads, then the process gets batch k's value targets, minibatch rows,
+  learning rates and the actor's gradient norms (:meth:`CriticProcess.train`).
 * the process: the critic's clipped value loss (TorchRL's ``ClipPPOLoss.loss_critic``), gradient
   clip and Adam step on each minibatch the actor's update drew, at the learning rate the actor's
   step used; then the critic normaliser's update over batch k; then the values of batch k+1.
@@ -20,8 +20,8 @@ So the critic sees the same minibatches, learning rates and normaliser statistic
 as in the learner's thread. What differs is the joint gradient clip: the critic's step clips by the
 joint norm exactly (the actor's norm at each step comes with the batch), but the actor's steps
 cannot wait for the critic's, so the actor clips by its own norm joined with the critic's norm of
-the same step one update earlier. The process
-runs at the lowest priority (``nice`` 19), so it takes the idle core and yields to MuJoCo's threads.
+the same step one update earlier. The process runs at the lowest priority (``nice`` 19), so it
+takes the idle core and yields to MuJoCo's threads.
 The critic's parameters and normaliser live in shared memory: the learner's critic module is the
 same tensors, up to date whenever the process waits for work (after :meth:`values` and
 :meth:`optimizer_state`).
