@@ -101,6 +101,11 @@ def add_task_env_arguments(parser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
 
 
+LEARNER_CRITIC = "ppo.critic_process=false"
+"""The override that keeps the critic in the learner's process (in a thread beside the actor's): the
+trainer of the passes before the seventeenth, whose parts the benchmarks that time them take apart."""
+
+
 def task_from_arguments(a):
     """The preset's config (``--set`` applied) and its ``--stage`` task with MuJoCo on ``--nthread``
     threads, from the arguments of :func:`add_task_env_arguments`."""

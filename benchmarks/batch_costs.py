@@ -38,9 +38,9 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from _common import interleaved_thread_ms, load_average, machine
+from _common import LEARNER_CRITIC, interleaved_thread_ms, load_average, machine
 from semloco.rl import ppo
-from semloco.rl.config import preset
+from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import SamplingPolicy
 
 
@@ -81,7 +81,7 @@ def main():
         raise SystemExit("--reps and --iterations must be >= 1")
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = preset("cpu")
+    cfg = apply_overrides(preset("cpu"), [LEARNER_CRITIC])  # the trainer these parts belong to
     task = cfg.stage_task(0)
     print(f"machine: {machine()}; load average {load_average()}")
     ours = ppo.PPOTrainer(task, cfg.ppo, cfg.networks)

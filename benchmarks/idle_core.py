@@ -41,7 +41,7 @@ from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
-from _common import machine, step_open_loop
+from _common import LEARNER_CRITIC, machine, step_open_loop
 from train_throughput import _time
 
 from semloco.envs import Go2Env
@@ -318,7 +318,7 @@ def main():
     if not a.probes or set(a.probes) - set("01234"):
         raise SystemExit(f"--probes: digits 0-4, got {a.probes!r}")
     torch.set_num_threads(1)
-    cfg = apply_overrides(preset(a.preset), a.overrides)
+    cfg = apply_overrides(preset(a.preset), [LEARNER_CRITIC] + a.overrides)  # the trainer these probes ran beside
     if a.networks == "paper":
         cfg = replace(cfg, networks=NetworkConfig())
     task = cfg.stage_task(0)

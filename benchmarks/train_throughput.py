@@ -353,8 +353,10 @@ def run_profile(task, cfg, a) -> None:
     # parts overlap (its "loss forward" and "backward" are the actor's, while the critic's run beside them;
     # then the wait for the critic's thread).
     trainers = {"before": LegacyTrainer(task, before_ppo, cfg.networks),
-                "after": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=False), cfg.networks),
-                "beside": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=True), cfg.networks)}
+                "after": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=False, critic_process=False),
+                                    cfg.networks),
+                "beside": PPOTrainer(task, replace(cfg.ppo, critic_beside_actor=True, critic_process=False),
+                                     cfg.networks)}
     clock = time.process_time if a.clock == "cpu" else time.perf_counter
     parts = profile_iterations(trainers, a.iterations, clock)
     batch_n = cfg.num_envs * cfg.ppo.steps_per_env

@@ -26,7 +26,7 @@ from dataclasses import replace
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from _common import load_average, machine
+from _common import LEARNER_CRITIC, load_average, machine
 from semloco.rl.config import apply_overrides, preset
 from semloco.rl.networks import NetworkConfig
 from semloco.rl.ppo import PPOTrainer
@@ -52,7 +52,7 @@ def main():
     a = p.parse_args()
     if a.rows < 1:
         p.error("--rows must be >= 1")
-    cfg = apply_overrides(preset(a.preset), a.overrides)
+    cfg = apply_overrides(preset(a.preset), [LEARNER_CRITIC] + a.overrides)  # the update of the learner's critic
     torch.set_num_threads(cfg.torch_threads or torch.get_num_threads())
     networks = cfg.networks if a.networks == "preset" else NetworkConfig()
     ppo = replace(cfg.ppo, critic_beside_actor=False)

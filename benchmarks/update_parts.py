@@ -24,7 +24,7 @@ import time
 
 import torch
 
-from _common import interleaved_thread_ms, load_average, machine
+from _common import LEARNER_CRITIC, interleaved_thread_ms, load_average, machine
 from semloco.rl.ppo import PPOTrainer, Stopwatch
 from semloco.rl.train import build_config
 
@@ -94,7 +94,7 @@ def main():
     print(f"{'fraction':>8} {'update s':>9} " + " ".join(f"{part:>11}" for part in PARTS) + f" {'unlisted':>9}")
     last = None
     for fraction in a.fractions:
-        cfg = build_config("cpu", [f"ppo.critic_fraction={fraction}", *a.overrides], None, 0)
+        cfg = build_config("cpu", [LEARNER_CRITIC, f"ppo.critic_fraction={fraction}", *a.overrides], None, 0)
         trainer = PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks)
         try:
             flat = collected_batch(trainer)

@@ -302,8 +302,9 @@ def test_the_cpu_avoid_preset_is_the_cpu_preset_with_the_avoidance_signal():
     assert avoid.task.observation.footholds and avoid.networks.foothold_inputs
     assert avoid.stage_task(0).command.ranges == ((0.3, 0.5), (-0.1, 0.1), (-0.3, 0.3))
     assert avoid.stage_task(1).command == cpu.stage_task(1).command
-    # E8 trained before the cpu preset took 6 of its 8 minibatch steps
-    assert cpu.ppo.minibatch_steps == 6 and avoid.ppo == replace(cpu.ppo, minibatch_steps=8)
+    # E8 trained before the cpu preset took 6 of its 8 minibatch steps and moved the critic to a process
+    assert cpu.ppo.minibatch_steps == 6 and cpu.ppo.critic_process
+    assert avoid.ppo == replace(cpu.ppo, minibatch_steps=8, critic_process=False)
 
 
 def _fake_checkpoint(path, fmt, preset_name, overrides, **extra):
@@ -321,15 +322,21 @@ def test_a_format_1_checkpoint_of_a_cpu_preset_keeps_the_whole_schedule_it_train
 
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, preset_name, ["stages.0.max_minutes=3"]))
     cfg = checkpoint_config(ck)
-    assert ck["format"] == 2 and ck["overrides"] == ["ppo.minibatch_steps=None", "stages.0.max_minutes=3"]
+    assert ck["format"] == 3 and ck["overrides"] == ["ppo.critic_process=false", "ppo.minibatch_steps=None",
+                                                     "stages.0.max_minutes=3"]
     assert cfg.ppo.minibatch_steps is None and (cfg.ppo.epochs, cfg.ppo.minibatches) == (2, 4)
+    assert not cfg.ppo.critic_process
     assert cfg.stages[0].max_minutes == 3
     # a schedule the run set itself comes after the upgrade's and wins
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "b.pt", 1, preset_name, ["ppo.minibatch_steps=5"]))
     assert checkpoint_config(ck).ppo.minibatch_steps == 5
-    # a format-2 checkpoint is read as saved: the preset's 6 steps
+    # a format-2 checkpoint keeps the preset's 6 steps and trained the critic in the learner
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 2, preset_name, []))
-    assert ck["overrides"] == [] and checkpoint_config(ck).ppo.minibatch_steps == 6
+    assert ck["overrides"] == ["ppo.critic_process=false"] and checkpoint_config(ck).ppo.minibatch_steps == 6
+    assert not checkpoint_config(ck).ppo.critic_process
+    # a format-3 checkpoint is read as saved: the preset's critic process
+    ck = read_checkpoint(_fake_checkpoint(tmp_path / "e.pt", 3, preset_name, []))
+    assert ck["overrides"] == [] and checkpoint_config(ck).ppo.critic_process
     # a run of the old preset with fewer minibatch slots than the new preset's 6 steps still builds
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "d.pt", 1, preset_name, ["ppo.epochs=1"]))
     assert checkpoint_config(ck).ppo.update_steps == 4
@@ -345,19 +352,21 @@ def test_resuming_a_format_1_cpu_checkpoint_trains_on_with_its_whole_schedule(tm
     train_mod.main(["--resume", str(path), "--set", "stages.0.max_minutes=4", "--no-progress", "--logger", "none"])
     assert seen["cfg"].ppo.update_steps == 8 and seen["cfg"].stages[0].max_minutes == 4
     # what the resumed run's checkpoints record: the upgrade's override first, then the run's
-    assert seen["overrides"] == ["ppo.minibatch_steps=None", "stages.0.max_minutes=3", "stages.0.max_minutes=4"]
-    assert seen["resume"]["format"] == 2
+    assert seen["overrides"] == ["ppo.critic_process=false", "ppo.minibatch_steps=None", "stages.0.max_minutes=3",
+                                 "stages.0.max_minutes=4"]
+    assert seen["resume"]["format"] == 3 and not seen["cfg"].ppo.critic_process
 
 
-def test_a_slim_copy_of_a_format_1_checkpoint_is_format_2_and_upgraded_once(tmp_path):
+def test_a_slim_copy_of_a_format_1_checkpoint_is_format_3_and_upgraded_once(tmp_path):
     from semloco.rl.train import read_checkpoint, slim_checkpoint
 
     trainer = {"actor": {}, "critic": {}, "policy": {}, "iterations": 1, "env_steps": 64, "optimizer": {}}
     slim = slim_checkpoint(_fake_checkpoint(tmp_path / "a.pt", 1, "cpu", ["seed=1"], trainer=trainer),
                            tmp_path / "slim.pt")
     raw = load_checkpoint(slim)
-    assert raw["format"] == 2 and raw["slim"] and "optimizer" not in raw["trainer"]
-    assert raw["overrides"] == read_checkpoint(slim)["overrides"] == ["ppo.minibatch_steps=None", "seed=1"]
+    assert raw["format"] == 3 and raw["slim"] and "optimizer" not in raw["trainer"]
+    assert raw["overrides"] == read_checkpoint(slim)["overrides"] == ["ppo.critic_process=false",
+                                                                      "ppo.minibatch_steps=None", "seed=1"]
 
 
 def test_format_1_checkpoints_of_cpu_avoid_and_smoke_read_with_the_schedule_they_trained(tmp_path):
@@ -370,14 +379,14 @@ def test_format_1_checkpoints_of_cpu_avoid_and_smoke_read_with_the_schedule_they
     assert ck["overrides"] == ["ppo.minibatch_steps=None"] and cfg.ppo.update_steps == 8
     # smoke never set a step count: nothing is added
     ck = read_checkpoint(_fake_checkpoint(tmp_path / "b.pt", 1, "smoke", ["seed=1"]))
-    assert ck["format"] == 2 and ck["overrides"] == ["seed=1"]
+    assert ck["format"] == 3 and ck["overrides"] == ["seed=1"]
 
 
 def test_a_checkpoint_of_an_unknown_format_is_refused_by_name(tmp_path):
     from semloco.rl.train import CheckpointError, read_checkpoint
 
-    with pytest.raises(CheckpointError, match=r"--resume: .*c\.pt' has checkpoint format 3; this semloco reads format 2"):
-        read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 3, "cpu", []), "--resume")
+    with pytest.raises(CheckpointError, match=r"--resume: .*c\.pt' has checkpoint format 4; this semloco reads format 3"):
+        read_checkpoint(_fake_checkpoint(tmp_path / "c.pt", 4, "cpu", []), "--resume")
 
 
 def test_the_readmes_policies_read_with_the_schedule_they_trained():
@@ -389,4 +398,6 @@ def test_the_readmes_policies_read_with_the_schedule_they_trained():
     # run 3, E8 (trained as the cpu preset with the overrides cpu-avoid now holds), E7
     for name in ("cpu_long_virtual.pt", "stage1_touchdown_footholds_cmd_4M.pt", "stage1_touchdown_footholds_cmd.pt"):
         ck = read_checkpoint(folder / name)
-        assert ck["overrides"][0] == "ppo.minibatch_steps=None" and checkpoint_config(ck).ppo.update_steps == 8
+        cfg = checkpoint_config(ck)
+        assert "ppo.minibatch_steps=None" in ck["overrides"] and cfg.ppo.update_steps == 8
+        assert not cfg.ppo.critic_process  # trained with the critic in the learner

@@ -177,10 +177,13 @@ def preset(name: str) -> TrainConfig:
         # steps (0.4 M against 0.5 M; 1 epoch: 0.6 M; benchmarks/learning_speed.py, README). Of
         # those 8 minibatch steps 6 are taken (1.5 passes): the update takes about a quarter less,
         # and on five seeds stage 1 walked no later than with 8 (docs/throughput.md, "Thirteenth
-        # pass"). The results trained before this schedule pin ppo.minibatch_steps=8.
+        # pass"). The results trained before this schedule pin ppo.minibatch_steps=8. The critic
+        # trains in a process of its own beside the next collection (ppo.critic_process): 1.07-1.24x
+        # the steps/s on 2 cores, and stage 1 walked within the spread of the preset without it
+        # (docs/throughput.md, "Seventeenth pass"); the results trained before pin it false.
         return TrainConfig(
             preset="cpu", num_envs=256, torch_threads=1,
-            ppo=PPOConfig(epochs=2, minibatch_steps=6),
+            ppo=PPOConfig(epochs=2, minibatch_steps=6, critic_process=True),
             networks=NetworkConfig(actor_hidden=(256, 128, 64), critic_hidden=(256, 128, 64),
                                    map_channels=(4, 8), map_features=32),
             stages=_stages(20.0, 40.0, 50_000_000, 50_000_000, True),
@@ -214,6 +217,7 @@ CPU_AVOID_OVERRIDES = (
     "stages.0.command_initial=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
     "stages.0.command_ranges=((0.3,0.5),(-0.1,0.1),(-0.3,0.3))",
     "ppo.minibatch_steps=8",                     # E8 trained before the cpu preset took 6
+    "ppo.critic_process=false",                  # and with the critic in the learner
 )
 """``cpu-avoid``: the overrides of the ``cpu`` preset that trained E8 (the README's commands)."""
 

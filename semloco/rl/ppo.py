@@ -100,8 +100,10 @@ class PPOConfig:
     in the learner's process. The schedule is the same; the joint gradient clip is not quite: the
     critic's step clips by the joint norm of both networks' gradients (the actor's norm comes with
     the step), the actor's by its own norm and the critic's norm of the same step one update
-    earlier (:meth:`PPOTrainer._clip_actor_jointly`). Needs a main module that can be imported
-    (``if __name__ == "__main__":``), as multiprocessing's spawn does."""
+    earlier (:meth:`PPOTrainer._clip_actor_jointly`). On in the cpu presets: 1.07–1.24× the steps/s
+    on 2 cores, stage 1 walking within the spread of the trainer without it (docs/throughput.md,
+    "Seventeenth pass"). Needs a main module that can be imported (``if __name__ == "__main__":``),
+    as multiprocessing's spawn does."""
 
     @property
     def update_steps(self) -> int:

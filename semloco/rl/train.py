@@ -51,10 +51,13 @@ from semloco.rl.loggers import CSV_FIRST, DEFAULT_LOGGERS, RunLog, parse_loggers
 from semloco.rl.ppo import PPOTrainer, velocity_probe
 from semloco.versions import package_versions
 
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
 """2: the cpu presets take 6 minibatch steps per update; a format-1 checkpoint of a preset that now
 sets ``ppo.minibatch_steps`` trained every step of ``epochs × minibatches`` and is read with
-``ppo.minibatch_steps=None`` put before its own overrides (:func:`upgrade_checkpoint`)."""
+``ppo.minibatch_steps=None`` put before its own overrides. 3: the cpu presets train the critic in a
+process of its own (``ppo.critic_process``); an older checkpoint of a preset that now sets it
+trained the critic in the learner and is read with ``ppo.critic_process=false`` put first
+(:func:`upgrade_checkpoint`)."""
 CHECKPOINT_KEYS = ("format", "preset", "overrides", "ablation", "seed", "stage", "trainer")
 """Keys every checkpoint holds (a slim copy too)."""
 RESUME_KEYS = ("stage_elapsed_s", "total_iterations", "steps_before_stage", "summary")
@@ -121,7 +124,7 @@ def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: boo
         raise CheckpointError(f"{flag}: {name!r} is not a semloco checkpoint ({kind})") from None
     if not isinstance(ck, dict) or "format" not in ck or "trainer" not in ck:
         raise CheckpointError(f"{flag}: {name!r} is a torch file but not a semloco training checkpoint")
-    if ck["format"] == 1:
+    if ck["format"] in (1, 2):
         ck = upgrade_checkpoint(ck)
     if ck["format"] != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{flag}: {name!r} has checkpoint format {ck['format']!r}; this semloco reads "
@@ -140,17 +143,24 @@ def read_checkpoint(path: str | Path, flag: str = "--checkpoint", *, resume: boo
 
 
 def upgrade_checkpoint(ck: dict) -> dict:
-    """A format-1 checkpoint as format 2: before format 2 no preset set ``ppo.minibatch_steps``, so a
-    run of a preset that sets it now trained the whole schedule unless its overrides said otherwise
-    (they come after, and win). Other keys are unchanged; the file is not rewritten."""
-    if ck.get("format") != 1:
-        raise ValueError(f"upgrade_checkpoint: expected a format-1 checkpoint, got format {ck.get('format')!r}")
-    overrides = list(ck.get("overrides", []))
+    """A format-1 or format-2 checkpoint as format 3. Before format 2 no preset set
+    ``ppo.minibatch_steps``, so a format-1 run of a preset that sets it now trained the whole
+    schedule; before format 3 no preset set ``ppo.critic_process``, so an older run of a preset that
+    sets it now trained the critic in the learner. Each is said by an override put before the
+    run's own (which come after, and win). Other keys are unchanged; the file is not rewritten."""
+    fmt = ck.get("format")
+    if fmt not in (1, 2):
+        raise ValueError(f"upgrade_checkpoint: expected a format-1 or format-2 checkpoint, got format {fmt!r}")
     try:
-        sets_steps = preset(ck["preset"]).ppo.minibatch_steps is not None
+        ppo = preset(ck["preset"]).ppo
     except (KeyError, ValueError):  # no preset, or one that no longer exists: checkpoint_config says so
-        sets_steps = False
-    return {**ck, "format": 2, "overrides": (["ppo.minibatch_steps=None"] if sets_steps else []) + overrides}
+        ppo = None
+    first = []
+    if ppo is not None and ppo.critic_process:
+        first.append("ppo.critic_process=false")
+    if fmt == 1 and ppo is not None and ppo.minibatch_steps is not None:
+        first.append("ppo.minibatch_steps=None")
+    return {**ck, "format": CHECKPOINT_FORMAT, "overrides": first + list(ck.get("overrides", []))}
 
 
 def checkpoint_config(ck: dict, flag: str = "--checkpoint") -> TrainConfig:
