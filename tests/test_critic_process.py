@@ -25,14 +25,6 @@ def _trainer(process: bool, *extra: str, **kw):
     return PPOTrainer(cfg.stage_task(0), cfg.ppo, cfg.networks, **kw)
 
 
-@pytest.fixture
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _parameters(trainer) -> dict[str, torch.Tensor]:
     out = {f"actor.{k}": v.clone() for k, v in trainer.actor_net.state_dict().items()}
     out.update({f"critic.{k}": v.clone() for k, v in trainer.critic_net.state_dict().items()})
@@ -200,31 +192,22 @@ def test_merging_and_splitting_the_optimiser_state_are_inverse():
         _split_optimizer_state(merged, 4)
 
 
-@pytest.mark.parametrize("extra, kw", [
-    (("networks.critic_map_features=actor",), {}),
-    (("networks.critic_map_features=shared",), {}),
-    ((), {"workers": 2}),
+@pytest.mark.parametrize("extra, kw, threads", [
+    (("networks.critic_map_features=actor",), {}, 1),
+    (("networks.critic_map_features=shared",), {}, 1),
+    ((), {"workers": 2}, 1),
+    ((), {}, 2),
 ])
-def test_the_critic_trains_in_the_learner_where_the_process_cannot_take_it(extra, kw, one_torch_thread):
-    """A critic on the actor's map features, collector processes: no critic process (and the
-    critic's parameters stay with the learner's optimiser)."""
+def test_the_critic_trains_in_the_learner_where_the_process_cannot_take_it(extra, kw, threads, one_torch_thread):
+    """A critic on the actor's map features, collector processes, several torch threads: no critic
+    process (and the critic's parameters stay with the learner's optimiser)."""
+    torch.set_num_threads(threads)  # the fixture restores the count
     trainer = _trainer(True, *extra, **kw)
     try:
         assert trainer._critic_process is None and not trainer._in_process
         assert len(trainer._params) == len({id(p) for p in [*trainer.policy.parameters(), *trainer.value.parameters()]})
     finally:
         trainer.close()
-
-
-def test_the_critic_trains_in_the_learner_with_several_torch_threads():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        trainer = _trainer(True)
-        assert trainer._critic_process is None
-        trainer.close()
-    finally:
-        torch.set_num_threads(threads)
 
 
 def test_closing_the_trainer_ends_the_process_and_the_process_reports_its_errors(one_torch_thread):

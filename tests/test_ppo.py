@@ -319,15 +319,6 @@ def test_a_critic_fraction_needs_a_critic_with_its_own_encoder(critic_maps):
         _tiny_trainer(critic_maps, ("ppo.critic_fraction=0.5",))
 
 
-@pytest.fixture
-def one_torch_thread():
-    """The cpu presets' setting, under which the critic gets a thread of its own."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_the_critic_beside_the_actor_gives_the_sequential_update(one_torch_thread):
     """``ppo.critic_beside_actor``: the critic's loss and backward pass in a second thread move the
     parameters to the bit as one backward pass of the summed loss does, and log the same losses

@@ -26,10 +26,14 @@ def _params(path):
             **{f"critic.{k}": v for k, v in state["critic"].items()}}
 
 
-def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
-    cfg = build_config("smoke", TINY, None, 3)
-    train(cfg, tmp_path / "a", overrides=TINY, progress=False)
-    train(cfg, tmp_path / "b", overrides=TINY, progress=False, max_iterations=3)  # "killed" mid stage 1
+@pytest.mark.parametrize("critic_process", [False, True])
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path, critic_process):
+    """Stopped mid stage 1 and resumed: the uninterrupted run's parameters, with the critic in the
+    learner or in its own process (``ppo.critic_process``, the cpu presets')."""
+    over = TINY + [f"ppo.critic_process={str(critic_process).lower()}"]
+    cfg = build_config("smoke", over, None, 3)
+    train(cfg, tmp_path / "a", overrides=over, progress=False)
+    train(cfg, tmp_path / "b", overrides=over, progress=False, max_iterations=3)  # "killed" mid stage 1
     ckpt = load_checkpoint(tmp_path / "b" / "latest.pt")
     assert ckpt["total_iterations"] == 3
     resumed_cfg = build_config(ckpt["preset"], ckpt["overrides"], ckpt["ablation"], ckpt["seed"])

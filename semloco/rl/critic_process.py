@@ -84,7 +84,7 @@ class CriticProcess:
                                    batch_size=[steps, num_envs]).share_memory_() for _ in range(2)]
         self._values = [torch.zeros(steps, num_envs, 1).share_memory_() for _ in range(2)]
         self._targets = [torch.zeros(steps, num_envs, 1).share_memory_() for _ in range(2)]
-        ctx = mp.get_context("spawn")
+        ctx = _context()
         self._steps_ready = ctx.Semaphore(0)
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(target=_serve, name="semloco-critic", daemon=True,
@@ -189,6 +189,29 @@ class CriticProcess:
 
 
 # -------------------------------------------------------------------- the process
+def _context():
+    """A fork server that has imported this module: each critic process after the first starts in a
+    fraction of a second instead of importing torch and TorchRL anew (spawn's cost, ~3 s)."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])
+    return ctx
+
+
+def _alive(pid: int) -> bool:
+    """Whether the learner's process still runs (a killed one may linger as a zombie)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: whether the number is taken
+        try:
+            os.kill(pid, 0)
+        except (ProcessLookupError, PermissionError):
+            return False
+        return True
+
+
 def _serve(conn, parent: int, steps_ready, critic: Critic, networks: NetworkConfig, inputs, values, targets, loss_kwargs: dict,
            max_grad_norm: float, learning_rate: float) -> None:
     try:
@@ -249,7 +272,7 @@ class _Worker:
         td, out = self.inputs[slot], self.values[slot]
         for t in range(td.shape[0]):
             while not steps_ready.acquire(timeout=1.0):
-                if os.getppid() != parent:
+                if not _alive(parent):
                     return False
             out[t].copy_(self.value(td[t].select(*self.value.in_keys)).get("state_value"))
         return True

@@ -103,7 +103,7 @@ class PPOConfig:
     earlier (:meth:`PPOTrainer._clip_actor_jointly`). On in the cpu presets: 1.07–1.24× the steps/s
     on 2 cores, stage 1 walking within the spread of the trainer without it (docs/throughput.md,
     "Seventeenth pass"). Needs a main module that can be imported (``if __name__ == "__main__":``),
-    as multiprocessing's spawn does."""
+    as multiprocessing's fork server does."""
 
     @property
     def update_steps(self) -> int:
