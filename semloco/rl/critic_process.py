@@ -154,13 +154,14 @@ class CriticProcess:
         self._expect("loaded")
 
     def close(self) -> None:
-        """Stop the process (at once if it waits for the steps of an interrupted batch)."""
+        """Stop the process once it has finished the update handed to it (the critic's parameters are
+        then final), or at once if it waits for the steps of an interrupted batch."""
         if self._process.is_alive():
             try:
                 self._send("stop")
             except (BrokenPipeError, OSError):
                 pass
-            self._process.join(timeout=0.5 if self._armed else 10)
+            self._process.join(timeout=0.5 if self._armed else 120)
             if self._process.is_alive():
                 self._process.terminate()
                 self._process.join(timeout=5)
