@@ -638,7 +638,7 @@ def trainer_cpu_seconds(trainer: PPOTrainer) -> float:
     total = time.process_time()
     process = trainer._critic_process
     if process is not None:
-        with open(f"/proc/{process._process.pid}/stat") as f:
+        with open(f"/proc/{process.pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()
         total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
     return total

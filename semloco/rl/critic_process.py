@@ -30,6 +30,7 @@ same tensors, up to date whenever the process waits for work (after :meth:`value
 from __future__ import annotations
 
 import os
+import traceback
 from dataclasses import dataclass
 
 import torch
@@ -38,13 +39,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from semloco.rl import observation as ob
-from semloco.rl.networks import CRITIC_IN_KEYS, Critic, CriticModule, NetworkConfig, make_critic
+from semloco.rl.networks import CRITIC_IN_KEYS, Actor, Critic, CriticModule, NetworkConfig, make_actor, make_critic
 
 MICRO_ROWS = 384
 """Rows of each forward + backward pass of the critic's update (a minibatch's gradient is summed
 over passes of this size): a smaller working set beside MuJoCo's threads than a whole minibatch."""
 
-VECTOR_KEYS = (ob.OBS_COMMAND, ob.OBS_BEHAVIOUR, ob.OBS_PROPRIO, ob.CRITIC_STATE)
+VECTOR_KEYS = tuple(k for k in CRITIC_IN_KEYS if k != ob.CRITIC_MAPS)
 """The critic's vector inputs, in the order of :meth:`Critic.vector`."""
 
 
@@ -119,6 +120,11 @@ class CriticProcess:
         self._t += 1
         self._steps_ready.release()
 
+    @property
+    def pid(self) -> int:
+        """The process's id (its CPU time is in ``/proc/<pid>/stat``)."""
+        return self._process.pid
+
     def values(self) -> torch.Tensor:
         """The critic's values ``[N, T, 1]`` of this batch's states (waits for the process)."""
         if not self._armed or self._t != self.steps:
@@ -181,8 +187,6 @@ class CriticProcess:
                 raise RuntimeError(f"the critic process failed:\n{reply[1]}")
             if reply[0] == "trained":
                 self.last_stats = CriticTrainStats(reply[1], tuple(reply[2]))
-                if kind == "trained":
-                    return reply
                 continue
             if reply[0] != kind:
                 raise RuntimeError(f"the critic process replied {reply[0]!r}, expected {kind!r}")
@@ -213,14 +217,13 @@ def _alive(pid: int) -> bool:
         return True
 
 
-def _serve(conn, parent: int, steps_ready, critic: Critic, networks: NetworkConfig, inputs, values, targets, loss_kwargs: dict,
-           max_grad_norm: float, learning_rate: float) -> None:
+def _serve(conn, parent: int, steps_ready, critic: Critic, networks: NetworkConfig, inputs, values, targets,
+           loss_kwargs: dict, max_grad_norm: float, learning_rate: float) -> None:
     try:
         os.nice(19)
     except OSError:
         pass
     torch.set_num_threads(1)
-    import traceback
     try:
         worker = _Worker(critic, networks, inputs, values, targets, loss_kwargs, max_grad_norm, learning_rate)
         conn.send(("ready",))
@@ -254,8 +257,7 @@ def _serve(conn, parent: int, steps_ready, critic: Critic, networks: NetworkConf
 class _Worker:
     def __init__(self, critic: Critic, networks: NetworkConfig, inputs, values, targets, loss_kwargs: dict,
                  max_grad_norm: float, learning_rate: float):
-        from semloco.rl.networks import Actor, make_actor
-        from semloco.rl.ppo import SemLocoPPOLoss
+        from semloco.rl.ppo import SemLocoPPOLoss  # ppo imports this module
 
         self.critic, self.inputs, self.values, self.targets = critic, inputs, values, targets
         self.value: CriticModule = make_critic(critic)
@@ -322,7 +324,7 @@ class RecordingPolicy(TensorDictModuleBase):
 
     Example:
         >>> collecting = RecordingPolicy(SamplingPolicy(make_actor(Actor())), critic_process)
-        >>> # td: the actor's inputs and the critic's (obs_*, critic_state [N, 45], critic_maps [N, 2, 30, 24])
+        >>> # td: the actor's inputs and the critic's (obs_*, critic_state [N, 41], critic_maps [N, 2, 30, 24])
         >>> collecting(td)["action"].shape
         torch.Size([N, 12])
     """

@@ -609,6 +609,7 @@ class PPOTrainer:
         stats = []
         steps = ppo.update_steps
         rows, rates, norms = [], [], []  # for the critic process: each step's rows, learning rate, actor norm
+        logged = self._LOGGED_ACTOR if self._in_process else self._LOGGED  # the process reports the critic's loss
         for epoch in range(ppo.epochs):
             # drawn for every epoch, run or not: the generator moves as in the full schedule
             perm = torch.randperm(size, generator=self.generator).to(self.device)
@@ -668,10 +669,9 @@ class PPOTrainer:
                 if self.env is None and self.async_collection and ppo.weights_every_minibatch:
                     with watch("weight_sync"):
                         self.collector.update_policy_weights_()
-                logged = self._LOGGED_ACTOR if self._in_process else self._LOGGED
                 stats.append(torch.stack([losses[key].detach().reshape(()) for key in logged] + [grad_norm]))
         mean = torch.stack(stats).mean(0).tolist()
-        out = dict(zip((self._LOGGED_ACTOR if self._in_process else self._LOGGED) + ("grad_norm",), mean))
+        out = dict(zip(logged + ("grad_norm",), mean))
         if self._in_process:
             self._minibatch_log = (rows, rates, norms, critic_rows)
             last = self._critic_process.last_stats  # the critic's update of the previous batch
@@ -790,33 +790,27 @@ class PPOTrainer:
     def _update_normalizers(self, data: TensorDictBase) -> None:
         """Both normalisers' statistics over the batch, v̂ from the updated estimator. With
         ``critic_beside_actor`` the critic's thread estimates v̂ for half the rows beside this
-        thread's half (the same numbers as one pass), then updates the critic's normaliser."""
+        thread's half (the same numbers as one pass), then updates the critic's normaliser; with
+        ``critic_process`` that thread estimates half and the critic's process updates its own."""
         a, c = self.actor_net, self.critic_net
         command, behaviour, proprio = data[ob.OBS_COMMAND], data[ob.OBS_BEHAVIOUR], data[ob.OBS_PROPRIO]
         footholds = data[ob.OBS_FOOTHOLDS] if ob.OBS_FOOTHOLDS in a.in_keys else None
-        if self._in_process:  # the critic's normaliser is updated in its process
-            if data.shape[0] > 1:
-                half = data.shape[0] // 2
-                rest = self._critic_pool().submit(_estimate_without_grad, a, proprio[half:])
-                v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
-            else:
-                v_hat = a.estimate_velocity(proprio)
-            a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
-            return
-        critic_vector = c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
-        if not (self._critic_beside and data.shape[0] > 1):
+        critic_vector = None if self._in_process else c.vector(command, behaviour, proprio, data[ob.CRITIC_STATE])
+        if not ((self._critic_beside or self._in_process) and data.shape[0] > 1):
             a.normalizer.update(a.vector(command, behaviour, a.estimate_velocity(proprio), proprio, footholds))
-            c.normalizer.update(critic_vector)
+            if critic_vector is not None:
+                c.normalizer.update(critic_vector)
             return
         half = data.shape[0] // 2
         pool = self._critic_pool()
         rest = pool.submit(_estimate_without_grad, a, proprio[half:])
-        critic = pool.submit(c.normalizer.update, critic_vector)
+        critic = pool.submit(c.normalizer.update, critic_vector) if critic_vector is not None else None
         try:
             v_hat = torch.cat([a.estimate_velocity(proprio[:half]), rest.result()])
             a.normalizer.update(a.vector(command, behaviour, v_hat, proprio, footholds))
         finally:
-            critic.result()  # no statistics may change after this returns or raises
+            if critic is not None:
+                critic.result()  # no statistics may change after this returns or raises
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
